@@ -1,0 +1,413 @@
+"""Read (and, re-exported from :mod:`hmapjax.data.bop_write`, write) BOP-format datasets.
+
+BOP is the layout of LineMOD, Occluded LineMOD, YCB-Video and the other datasets of the
+BOP benchmark; field names follow bop_toolkit's ``docs/bop_datasets_format.md``
+(https://github.com/thodan/bop_toolkit). All lengths are in mm, ``R`` maps model to camera
+coordinates (``x_cam = R @ x_model + t``), image ids and object ids are ints. Every problem
+with the data on disk raises :class:`BOPFormatError` naming the file and the key. The record
+types live in :mod:`hmapjax.data.bop_types`; this module is the one to import.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any, NoReturn
+
+import cv2
+import numpy as np
+
+from hmapjax.data.bop_types import (
+    CORNER_BITS,
+    RESULTS_HEADER,
+    BOPFormatError,
+    Camera,
+    GTInfo,
+    GTInstance,
+    Model,
+    ModelInfo,
+    ResultRow,
+    Scene,
+    SceneImage,
+    TestTarget,
+    depth_path,
+    mask_path,
+    model_diameter,
+    model_path,
+    rgb_path,
+    scene_path,
+)
+from hmapjax.data.bop_write import (
+    atomic_write,
+    write_camera,
+    write_depth,
+    write_image,
+    write_json,
+    write_mask,
+    write_model,
+    write_models,
+    write_models_info,
+    write_results_csv,
+    write_scene,
+    write_scene_camera,
+    write_scene_gt,
+    write_scene_gt_info,
+    write_test_targets,
+)
+
+__all__ = [
+    "BOPFormatError", "CORNER_BITS", "RESULTS_HEADER", "Camera", "GTInfo", "GTInstance", "Model",
+    "ModelInfo", "ResultRow", "Scene", "SceneImage", "TestTarget", "depth_path", "mask_path",
+    "model_diameter", "model_path", "rgb_path", "scene_path", "list_scenes", "load_camera",
+    "load_depth", "load_image", "load_mask", "load_models", "load_models_info", "load_scene",
+    "load_test_targets", "read_json", "read_results_csv", "atomic_write", "write_camera",
+    "write_depth", "write_image", "write_json", "write_mask", "write_model", "write_models",
+    "write_models_info", "write_results_csv", "write_scene", "write_scene_camera",
+    "write_scene_gt", "write_scene_gt_info", "write_test_targets",
+]
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _fail(where, msg: str) -> NoReturn:
+    raise BOPFormatError(f"{where}: {msg}")
+
+
+def read_json(path) -> Any:
+    """Parse a JSON file; a missing file or bad JSON (with line/column) is a BOPFormatError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        _fail(path, "file not found")
+    except (OSError, UnicodeDecodeError) as e:
+        raise BOPFormatError(f"{path}: cannot read: {e}") from e
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise BOPFormatError(
+            f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+
+
+def _key(d, key: str, where):
+    if not isinstance(d, dict):
+        _fail(where, f"expected a JSON object, got {type(d).__name__}")
+    if key not in d:
+        _fail(where, f"missing key '{key}'")
+    return d[key]
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _number(x, where, key: str) -> float:
+    if not _is_number(x):
+        _fail(where, f"key '{key}' must be a number, got {x!r}")
+    return float(x)
+
+
+def _int(x, where, key: str) -> int:
+    if not (_is_number(x) and float(x).is_integer()):
+        _fail(where, f"key '{key}' must be an integer, got {x!r}")
+    return int(x)
+
+
+def _numbers(x, n: int, where, key: str) -> np.ndarray:
+    """A flat JSON list of exactly ``n`` numbers as float64."""
+    if not isinstance(x, list):
+        _fail(where, f"key '{key}' must be a list of {n} numbers, got {type(x).__name__}")
+    if len(x) != n:
+        _fail(where, f"key '{key}' must be a list of {n} numbers, got {len(x)}")
+    if not all(_is_number(v) for v in x):
+        _fail(where, f"key '{key}' must be a list of {n} numbers, got a non-number")
+    return np.asarray(x, np.float64)
+
+
+def _id_map(obj, path, what: str) -> dict[int, Any]:
+    """A JSON object keyed by decimal ids ("0", "1", ...) as {int: value}, sorted."""
+    if not isinstance(obj, dict):
+        _fail(path, f"expected a JSON object keyed by {what} id, got {type(obj).__name__}")
+    out = {}
+    for k, v in obj.items():
+        if not k.isdigit():
+            _fail(path, f"{what} key '{k}' is not a non-negative integer")
+        out[int(k)] = v
+    return dict(sorted(out.items()))
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def _parse_model_info(obj_id: int, d, where: str) -> ModelInfo:
+    mins = np.array([_number(_key(d, f"min_{a}", where), where, f"min_{a}") for a in "xyz"])
+    sizes = np.array([_number(_key(d, f"size_{a}", where), where, f"size_{a}") for a in "xyz"])
+    diameter = _number(d["diameter"], where, "diameter") if "diameter" in d else None
+    sym_d = d.get("symmetries_discrete", [])
+    if not isinstance(sym_d, list):
+        _fail(where, "key 'symmetries_discrete' must be a list")
+    sym_d = np.array([_numbers(s, 16, where, f"symmetries_discrete[{i}]").reshape(4, 4)
+                      for i, s in enumerate(sym_d)]).reshape(-1, 4, 4)
+    sym_c = d.get("symmetries_continuous", [])
+    if not isinstance(sym_c, list):
+        _fail(where, "key 'symmetries_continuous' must be a list")
+    conts = []
+    for i, s in enumerate(sym_c):
+        w = f"{where}, symmetries_continuous[{i}]"
+        # bop_toolkit always writes an offset; default it to the origin when absent.
+        axis = _numbers(_key(s, "axis", w), 3, w, "axis")
+        off = _numbers(s["offset"], 3, w, "offset") if "offset" in s else np.zeros(3)
+        conts.append({"axis": axis, "offset": off})
+    return ModelInfo(obj_id=obj_id, mins=mins, sizes=sizes, diameter=diameter,
+                     symmetries_discrete=sym_d, symmetries_continuous=conts)
+
+
+def load_models_info(path) -> dict[int, ModelInfo]:
+    """Parse ``models_info.json`` into {obj_id: ModelInfo}."""
+    path = Path(path)
+    return {i: _parse_model_info(i, d, f"{path}: object '{i}'")
+            for i, d in _id_map(read_json(path), path, "object").items()}
+
+
+def _ply_texture_files(path: Path) -> list[str]:
+    """Names in the PLY header's ``comment TextureFile NAME`` lines (as in YCB-V models)."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16).split(b"end_header", 1)[0].decode("latin-1")
+    return [ln.split(None, 2)[2].strip() for ln in head.splitlines()
+            if ln.lower().startswith("comment texturefile ") and len(ln.split(None, 2)) == 3]
+
+
+def _load_mesh(path: Path):
+    """(vertices (V,3) float32, faces (F,3) int32, colors (V,3) uint8 | None) of a PLY."""
+    import trimesh  # deferred: only model loading needs it
+
+    if not path.is_file():
+        _fail(path, "file not found")
+    try:
+        # process=False keeps the vertex order and duplicate vertices that colours index.
+        mesh = trimesh.load(path, process=False)
+        if isinstance(mesh, trimesh.Scene):
+            mesh = mesh.to_mesh()
+    except Exception as e:
+        raise BOPFormatError(f"{path}: cannot load the model: {e}") from e
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), np.float32)
+    if len(vertices) == 0:
+        _fail(path, "the model has no vertices")
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), np.int32).reshape(-1, 3)
+    visual, colors = getattr(mesh, "visual", None), None
+    if isinstance(mesh, trimesh.PointCloud):
+        colors = mesh.colors if len(mesh.colors) == len(vertices) else None
+    elif visual is not None and visual.kind == "texture":
+        # Sample the texture at each vertex's UV. trimesh substitutes a grey placeholder for
+        # a missing texture file, so check the file named in the header first.
+        missing = [n for n in _ply_texture_files(path) if not (path.parent / n).is_file()]
+        if missing:
+            warnings.warn(f"{path}: texture {missing[0]} not found; no vertex colours",
+                          stacklevel=3)
+            visual = None
+        else:
+            visual = visual.to_color()
+    if visual is not None and visual.kind == "vertex":
+        colors = visual.vertex_colors
+    if colors is not None:
+        colors = np.asarray(colors)[:, :3].astype(np.uint8)
+    return vertices, faces, colors
+
+
+def load_models(models_dir, obj_ids=None) -> dict[int, Model]:
+    """Load ``models_info.json`` and ``obj_XXXXXX.ply`` of ``obj_ids`` (default: all listed)."""
+    models_dir = Path(models_dir)
+    info_path = models_dir / "models_info.json"
+    infos = load_models_info(info_path)
+    models = {}
+    for obj_id in sorted(infos) if obj_ids is None else obj_ids:
+        if obj_id not in infos:
+            _fail(info_path, f"no entry for object '{obj_id}'")
+        info = infos[obj_id]
+        vertices, faces, colors = _load_mesh(model_path(models_dir, obj_id))
+        diameter = model_diameter(vertices) if info.diameter is None else info.diameter
+        models[obj_id] = Model(
+            obj_id=obj_id, vertices=vertices, faces=faces, colors=colors, diameter=diameter,
+            mins=info.mins, sizes=info.sizes, symmetries_discrete=info.symmetries_discrete,
+            symmetries_continuous=info.symmetries_continuous)
+    return models
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def load_camera(dataset_dir, filename: str = "camera.json") -> Camera:
+    """Parse ``DATASET/camera.json`` (some datasets name it e.g. camera_primesense.json)."""
+    path = Path(dataset_dir) / filename
+    d = read_json(path)
+    v = {k: _number(_key(d, k, path), path, k) for k in ("cx", "cy", "fx", "fy", "depth_scale")}
+    return Camera(width=_int(_key(d, "width", path), path, "width"),
+                  height=_int(_key(d, "height", path), path, "height"), **v)
+
+
+def list_scenes(split_dir) -> list[int]:
+    """Sorted ids of the numbered scene folders in ``DATASET/SPLIT``."""
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        _fail(split_dir, "folder not found")
+    return sorted(int(p.name) for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def _rotation(x, where, key) -> np.ndarray:
+    return _numbers(x, 9, where, key).reshape(3, 3)
+
+
+def _parse_gt_info(d, where) -> GTInfo:
+    # Fields checked in the order bop_toolkit writes them, so the first missing one is named.
+    v: dict[str, Any] = {k: _numbers(_key(d, k, where), 4, where, k).astype(np.int64)
+                         for k in ("bbox_obj", "bbox_visib")}
+    v.update({k: _int(_key(d, k, where), where, k)
+              for k in ("px_count_all", "px_count_valid", "px_count_visib")})
+    return GTInfo(visib_fract=_number(_key(d, "visib_fract", where), where, "visib_fract"), **v)
+
+
+def _image_lists(path: Path, images: dict[int, SceneImage]) -> dict[int, list]:
+    """A per-image JSON file (scene_gt / scene_gt_info): {im_id: list}, ids in scene_camera."""
+    out = _id_map(read_json(path), path, "image")
+    for im_id, entries in out.items():
+        if im_id not in images:
+            _fail(f"{path}: image '{im_id}'", "not listed in scene_camera.json")
+        if not isinstance(entries, list):
+            _fail(f"{path}: image '{im_id}'", "expected a list of instances")
+    return out
+
+
+def load_scene(scene_dir, require_gt: bool = True) -> Scene:
+    """Parse ``scene_camera.json``, ``scene_gt.json`` and (when present) ``scene_gt_info.json``.
+
+    ``require_gt=False`` accepts scenes without scene_gt.json (test sets with hidden GT).
+    """
+    scene_dir = Path(scene_dir)
+    if not scene_dir.is_dir():
+        _fail(scene_dir, "scene folder not found")
+    cam_path = scene_dir / "scene_camera.json"
+    images = {}
+    for im_id, c in _id_map(read_json(cam_path), cam_path, "image").items():
+        w = f"{cam_path}: image '{im_id}'"
+        im = SceneImage(im_id=im_id, K=_numbers(_key(c, "cam_K", w), 9, w, "cam_K").reshape(3, 3),
+                        depth_scale=_number(_key(c, "depth_scale", w), w, "depth_scale"))
+        if "cam_R_w2c" in c or "cam_t_w2c" in c:
+            im.R_w2c = _rotation(_key(c, "cam_R_w2c", w), w, "cam_R_w2c")
+            im.t_w2c = _numbers(_key(c, "cam_t_w2c", w), 3, w, "cam_t_w2c")
+        images[im_id] = im
+
+    gt_path = scene_dir / "scene_gt.json"
+    if require_gt or gt_path.exists():
+        for im_id, entries in _image_lists(gt_path, images).items():
+            for i, e in enumerate(entries):
+                w = f"{gt_path}: image '{im_id}', entry {i}"
+                images[im_id].gts.append(GTInstance(
+                    obj_id=_int(_key(e, "obj_id", w), w, "obj_id"),
+                    R=_rotation(_key(e, "cam_R_m2c", w), w, "cam_R_m2c"),
+                    t=_numbers(_key(e, "cam_t_m2c", w), 3, w, "cam_t_m2c")))
+
+    info_path = scene_dir / "scene_gt_info.json"  # optional in several real datasets
+    if info_path.exists():
+        infos = _image_lists(info_path, images)
+        for im_id, im in images.items():
+            entries = infos.get(im_id, [])
+            if len(entries) != len(im.gts):
+                _fail(f"{info_path}: image '{im_id}'", f"{len(entries)} entries but "
+                      f"{len(im.gts)} instances in scene_gt.json")
+            for i, (gt, e) in enumerate(zip(im.gts, entries, strict=True)):
+                gt.info = _parse_gt_info(e, f"{info_path}: image '{im_id}', entry {i}")
+    scene_id = int(scene_dir.name) if scene_dir.name.isdigit() else None
+    return Scene(path=scene_dir, scene_id=scene_id, images=images)
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def _read_image(path: Path, flags: int) -> np.ndarray:
+    # imdecode of the bytes (not imread) tells a missing file from an unreadable one and
+    # copes with non-ASCII paths.
+    try:
+        data = np.fromfile(path, np.uint8)
+    except FileNotFoundError:
+        _fail(path, "file not found")
+    except OSError as e:
+        raise BOPFormatError(f"{path}: cannot read: {e}") from e
+    im = cv2.imdecode(data, flags) if data.size else None
+    if im is None:
+        _fail(path, "cv2 cannot decode the image")
+    return im
+
+
+def load_image(scene_dir, im_id: int) -> np.ndarray:
+    """(H,W,3) uint8 RGB from ``rgb/XXXXXX.png`` or ``.jpg``."""
+    candidates = [rgb_path(scene_dir, im_id, ext) for ext in (".png", ".jpg", ".jpeg")]
+    path = next((p for p in candidates if p.exists()), None)
+    if path is None:
+        _fail(candidates[0].with_suffix(".{png,jpg}"), "file not found")
+    return cv2.cvtColor(_read_image(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def load_depth(scene_dir, im_id: int, depth_scale: float) -> np.ndarray:
+    """(H,W) float32 depth in mm = raw uint16 of ``depth/XXXXXX.png`` * depth_scale; 0 = none."""
+    path = depth_path(scene_dir, im_id)
+    raw = _read_image(path, cv2.IMREAD_UNCHANGED)
+    if raw.ndim != 2:
+        _fail(path, f"expected a single-channel depth image, got shape {raw.shape}")
+    return (raw.astype(np.float64) * depth_scale).astype(np.float32)
+
+
+def load_mask(scene_dir, im_id: int, gt_idx: int, visib: bool = True) -> np.ndarray:
+    """(H,W) bool of ``mask_visib/`` (visible part) or ``mask/`` (full silhouette)."""
+    return _read_image(mask_path(scene_dir, im_id, gt_idx, visib), cv2.IMREAD_GRAYSCALE) > 0
+
+
+# ----------------------------------------------------------------------------- targets, results
+
+
+def load_test_targets(dataset_dir, filename: str = "test_targets_bop19.json") -> list[TestTarget]:
+    """The list of (scene_id, im_id, obj_id, inst_count) to evaluate, in file order."""
+    path = Path(dataset_dir) / filename
+    items = read_json(path)
+    if not isinstance(items, list):
+        _fail(path, f"expected a JSON list, got {type(items).__name__}")
+    out = []
+    for i, d in enumerate(items):
+        w = f"{path}: entry {i}"
+        opt = {k: _int(d[k], w, k) for k in ("obj_id", "inst_count") if isinstance(d, dict)
+               and k in d}
+        out.append(TestTarget(scene_id=_int(_key(d, "scene_id", w), w, "scene_id"),
+                              im_id=_int(_key(d, "im_id", w), w, "im_id"), **opt))
+    return out
+
+
+def read_results_csv(path) -> list[ResultRow]:
+    """Parse a BOP results CSV (header RESULTS_HEADER; the old header without time too)."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        _fail(path, "file not found")
+    header = lines[0].strip() if lines else ""
+    if header not in (RESULTS_HEADER, RESULTS_HEADER.removesuffix(",time")):
+        _fail(f"{path}: line 1", f"expected header '{RESULTS_HEADER}', got '{header}'")
+    n_cols = header.count(",") + 1
+    rows = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        where, cols = f"{path}: line {n}", line.split(",")
+        if len(cols) != n_cols:
+            _fail(where, f"expected {n_cols} comma-separated fields, got {len(cols)}")
+        try:
+            ids = [int(c) for c in cols[:3]]
+            score, time = float(cols[3]), float(cols[6]) if n_cols > 6 else -1.0
+            R, t = np.array(cols[4].split(), np.float64), np.array(cols[5].split(), np.float64)
+        except ValueError as e:
+            raise BOPFormatError(f"{where}: {e}") from None
+        if R.size != 9 or t.size != 3:
+            _fail(where, f"field 'R' needs 9 numbers and 't' 3, got {R.size} and {t.size}")
+        rows.append(ResultRow(scene_id=ids[0], im_id=ids[1], obj_id=ids[2], score=score,
+                              R=R.reshape(3, 3), t=t, time=time))
+    return rows

@@ -1,0 +1,136 @@
+"""PnP with known K: weighted DLT, decomposition, then a fixed number of weighted
+Levenberg-Marquardt steps on the reprojection error (jit-able, no data-dependent loops).
+
+The uncalibrated DLT minimises an algebraic error and ignores that K is known; the
+refinement minimises sum_i w_i ||pi(K (R X_i + t)) - p_i||^2, the maximum-likelihood
+objective under Gaussian pixel noise, which is what OpenCV's ITERATIVE solver does.
+
+The per-point work is written on (...,N) component arrays with reductions over the minor
+N axis: on XLA:CPU that ran 3x faster than stacking the (2N x 6) Jacobian and contracting
+it with einsum (B=1024, N=480: 7.5 ms against 24 ms for the normal equations).
+"""
+
+import jax.numpy as jnp
+
+from hmapjax.geometry.dlt import pose_from_projection, weighted_dlt_with_info
+from hmapjax.geometry.linalg import cholesky_solve, matmul
+from hmapjax.geometry.so3 import exp_map
+
+# Default LM steps. Measured by benchmarks/bench_dlt.py (B=1024, N=480, 2 px noise, 2-core
+# CPU): the DLT start has 1.32 px median corner error; one step gives 0.200 px (EPnP:
+# 0.205), two or more the converged 0.192 px (= OpenCV ITERATIVE). One step keeps
+# solve_pnp ~3x faster than the EPnP loop; each further step costs about as much as the
+# whole DLT. Pass refine_steps=2 or 3 where the last 4% of accuracy matters.
+REFINE_STEPS = 3
+_MIN_DEPTH = 1e-6  # mm; keeps the projection finite for points on the camera plane
+
+
+def _project_components(R, t, xyz, K):
+    """Rotated points p = R X (3 arrays (...,N)), homogeneous pixels h = K (p + t)."""
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    p = [R[..., i, 0, None] * x + R[..., i, 1, None] * y + R[..., i, 2, None] * z
+         for i in range(3)]
+    cam = [p[i] + t[..., i, None] for i in range(3)]
+    h = [sum(K[..., i, j, None] * cam[j] for j in range(3)) for i in range(3)]
+    h2 = jnp.where(jnp.abs(h[2]) < _MIN_DEPTH, _MIN_DEPTH, h[2])
+    return p, h[0] / h2, h[1] / h2, h2
+
+
+def _cost(R, t, uv, xyz, w, K):
+    _, u, v, _ = _project_components(R, t, xyz, K)
+    cost = jnp.sum(w * ((u - uv[..., 0]) ** 2 + (v - uv[..., 1]) ** 2), axis=-1)
+    return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+
+
+def _linearise(R, t, uv, xyz, w, K, hessian=True):
+    """At (R, t): g = sum w J^T r (...,6), the cost sum w ||r||^2 (...,) and, if
+    `hessian`, H = sum w J^T J (...,6,6), for the residual r = pi(K (R X + t)) - uv and
+    the update R <- exp(omega) R, t <- t + dt with parameters (omega, dt)."""
+    p, u, v, h2 = _project_components(R, t, xyz, K)
+    rows, res = [], (u - uv[..., 0], v - uv[..., 1])
+    for proj, k in ((u, 0), (v, 1)):
+        # d(h_k / h_2) / d cam = (K_k - proj K_2) / h_2; d cam / d omega = -[p]_x, and
+        # a^T (-[p]_x) = (p x a)^T.
+        a = [(K[..., k, j, None] - proj * K[..., 2, j, None]) / h2 for j in range(3)]
+        rows.append([p[1] * a[2] - p[2] * a[1], p[2] * a[0] - p[0] * a[2],
+                     p[0] * a[1] - p[1] * a[0], *a])
+
+    def dot(x, y):
+        return jnp.sum(w * (x[0] * y[0] + x[1] * y[1]), axis=-1)
+
+    cols = [(rows[0][k], rows[1][k]) for k in range(6)]
+    g = jnp.stack([dot(cols[k], res) for k in range(6)], axis=-1)
+    cost = dot(res, res)
+    cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+    if not hessian:
+        return g, cost
+    entries = {}
+    for k in range(6):
+        for m in range(k, 6):
+            entries[k, m] = entries[m, k] = dot(cols[k], cols[m])
+    H = jnp.stack([jnp.stack([entries[k, m] for m in range(6)], -1) for k in range(6)], -2)
+    return g, cost, H
+
+
+def refine_pose(R, t, uv, xyz, w, K, steps=REFINE_STEPS, damping=1e-3):
+    """`steps` weighted Levenberg-Marquardt steps on the reprojection error from (R, t).
+
+    The Gauss-Newton matrix H = J^T W J is formed once, at the start, and kept (a chord
+    method): each step then needs only the gradient and cost at the new pose, 7 fused
+    reductions over the points instead of 28, and from a DLT start the Jacobian changes by
+    a few percent, so convergence stays near-quadratic (tests compare with OpenCV's
+    ITERATIVE optimum). A step is kept only if it lowers the weighted squared error, so
+    the result is never worse than the start. Returns R, t and the final cost (...,).
+    """
+    g, cost, H = _linearise(R, t, uv, xyz, w, K)
+    diag = jnp.diagonal(H, axis1=-2, axis2=-1)
+    eye = jnp.eye(6, dtype=H.dtype)
+    lam = jnp.full(cost.shape, damping, H.dtype)
+    # Unrolled, not lax.scan: steps is small, and XLA:CPU ran a while-loop body ~1.5x
+    # slower (no fusion or scheduling across the loop boundary).
+    for _ in range(steps):
+        Hd = H + (lam[..., None] * diag + jnp.finfo(H.dtype).tiny ** 0.5)[..., None] * eye
+        delta = -cholesky_solve(Hd, g)
+        delta = jnp.where(jnp.isfinite(delta), delta, jnp.zeros_like(delta))
+        R_new = matmul(exp_map(delta[..., :3]), R)
+        t_new = t + delta[..., 3:]
+        g_new, cost_new = _linearise(R_new, t_new, uv, xyz, w, K, hessian=False)
+        better = cost_new <= cost
+        R = jnp.where(better[..., None, None], R_new, R)
+        t = jnp.where(better[..., None], t_new, t)
+        g = jnp.where(better[..., None], g_new, g)
+        cost = jnp.where(better, cost_new, cost)
+        lam = jnp.where(better, lam * 0.1, lam * 10.0)
+    return R, t, cost
+
+
+def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="inverse"):
+    """Weighted PnP with known intrinsics.
+
+    uv (...,N,2) pixels, xyz (...,N,3), w (...,N) >= 0, K (...,3,3) -> R (...,3,3),
+    t (...,3), info: the DLT's info (see weighted_dlt_with_info) plus `rmse`, the weighted
+    RMS reprojection error in pixels after refinement. Outputs are finite for finite input;
+    `info["valid"]` is False for degenerate input (all weights zero, fewer than 6 effective
+    points, coplanar points), where R, t are not to be trusted.
+    """
+    dtype = jnp.result_type(uv, xyz, w, K)
+    uv, xyz, w, K = (jnp.asarray(a, dtype) for a in (uv, xyz, w, K))
+    P, info = weighted_dlt_with_info(uv, xyz, w, method)
+    R, t = pose_from_projection(P, K)
+    R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(jnp.isfinite(t), t, jnp.zeros_like(t))
+    if refine_steps > 0:
+        R, t, cost = refine_pose(R, t, uv, xyz, w, K, refine_steps)
+    else:
+        cost = _cost(R, t, uv, xyz, w, K)
+    sw = jnp.maximum(jnp.sum(w, axis=-1), jnp.finfo(dtype).tiny)
+    rmse = jnp.sqrt(jnp.where(jnp.isfinite(cost), cost, 0.0) / sw)
+    info = {**info, "rmse": rmse, "valid": info["valid"] & jnp.isfinite(cost)}
+    return R, t, info
+
+
+def solve_pnp(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="inverse"):
+    """R (...,3,3), t (...,3) from weighted 2-D/3-D correspondences and K; see
+    solve_pnp_with_info for shapes and the degenerate-input flag."""
+    R, t, _ = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
+    return R, t
