@@ -38,7 +38,8 @@ def _normalise(cols, w, target_rms):
     c = [jnp.sum(w * a, axis=-1) for a in cols]
     d = [a - ci[..., None] for a, ci in zip(cols, c, strict=True)]
     ms = sum(jnp.sum(w * di * di, axis=-1) for di in d)
-    s = target_rms / jnp.sqrt(jnp.maximum(ms, _tiny(w)))
+    # The floor (in squared pixels / mm) keeps coincident points from scaling by 1e19.
+    s = target_rms / jnp.sqrt(jnp.maximum(ms, 1e-12))
     return [di * s[..., None] for di in d], jnp.stack(c, -1), s
 
 
@@ -90,7 +91,11 @@ def weighted_dlt_with_info(uv, xyz, w, method="inverse"):
     dtype = jnp.result_type(uv, xyz, w)
     uv, xyz, w = (jnp.asarray(a, dtype) for a in (uv, xyz, w))
     sw = jnp.sum(w, axis=-1)
-    wn = w / jnp.maximum(sw, _tiny(w))[..., None]
+    # All weights zero: normalise and solve with uniform weights instead (finite values and
+    # gradients; n_effective = 0 marks the result invalid). Double where keeps the unused
+    # branch's gradient finite.
+    has_w = (sw > 0)[..., None]
+    wn = jnp.where(has_w, w / jnp.where(has_w, sw[..., None], 1.0), 1.0 / w.shape[-1])
     (u, v), c2, s2 = _normalise([uv[..., 0], uv[..., 1]], wn, np.sqrt(2.0))
     X, c3, s3 = _normalise([xyz[..., i] for i in range(3)], wn, np.sqrt(3.0))
     M = _normal_matrix(u, v, [*X, jnp.ones_like(wn)], wn)
@@ -140,6 +145,7 @@ def pose_from_projection(P, K):
     sign = jnp.where(det3(A) < 0, -1.0, 1.0).astype(P.dtype)
     A = A * sign[..., None, None]
     R = nearest_rotation(A, True)
+    R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=R.dtype))  # rank < 2: no rotation
     scale = jnp.sum(R * A, axis=(-2, -1)) / 3.0
     t = sign[..., None] * M[..., 3] / jnp.maximum(scale, _tiny(scale))[..., None]
     return R, t

@@ -83,19 +83,21 @@ def cholesky_solve(H, g):
 
 # Inverse iteration: shift (relative to trace) and iteration count. The DLT's normal
 # matrix has lambda_0 / lambda_1 below 1e-2 for any usable input (noise-free: ~1e-7), so 3
-# iterations from the all-ones start reach float32 precision; tests compare with eigh.
+# iterations reach float32 precision; tests compare with eigh. The start vector is a fixed
+# irregular one: the all-ones vector is orthogonal to structured null vectors such as
+# (1, -1, 0, ...) and then misses them.
 INVERSE_SHIFT = 1e-6
 INVERSE_ITERS = 4
 
 
-def _inverse_iteration(M, iters=INVERSE_ITERS):
+def _inverse_iteration(M, start, iters=INVERSE_ITERS):
     """Smallest eigenpair of symmetric PSD M (...,n,n) by shifted inverse iteration with an
     unrolled Cholesky factorisation: elementwise arithmetic only, no LAPACK call."""
     n = M.shape[-1]
     eye = jnp.eye(n, dtype=M.dtype)
     tr = jnp.maximum(jnp.trace(M, axis1=-2, axis2=-1), jnp.finfo(M.dtype).tiny)
     L = cholesky_factor(M + (INVERSE_SHIFT * tr)[..., None, None] * eye)
-    v = jnp.ones(M.shape[:-1], M.dtype)
+    v = jnp.broadcast_to(start(jnp.arange(n, dtype=M.dtype)), M.shape[:-1])
     for _ in range(iters):
         v = cholesky_apply(L, v)
         v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
@@ -135,10 +137,11 @@ def smallest_eigenvector(M, method="inverse"):
     All three share the guarded JVP below (computed with eigh).
     """
     if method == "inverse":
-        v, e0 = _inverse_iteration(M)
+        v, e0 = _inverse_iteration(M, lambda k: jnp.sin(1.0 + 0.7 * k))
         tr = jnp.trace(M, axis1=-2, axis2=-1)
         deflated = M + tr[..., None, None] * v[..., :, None] * v[..., None, :]
-        _, e1 = _inverse_iteration(deflated)
+        # A different start: v0 took the first one's component in a repeated null space.
+        _, e1 = _inverse_iteration(deflated, lambda k: jnp.cos(2.0 + 1.3 * k))
         return v, e0, e1
     e, V = _decompose(M, method)
     return V[..., :, 0], e[..., 0], e[..., 1]

@@ -16,11 +16,13 @@ from hmapjax.geometry.dlt import pose_from_projection, weighted_dlt_with_info
 from hmapjax.geometry.linalg import cholesky_solve, matmul
 from hmapjax.geometry.so3 import exp_map
 
-# Default LM steps. Measured by benchmarks/bench_dlt.py (B=1024, N=480, 2 px noise, 2-core
-# CPU): the DLT start has 1.32 px median corner error; one step gives 0.200 px (EPnP:
-# 0.205), two or more the converged 0.192 px (= OpenCV ITERATIVE). One step keeps
-# solve_pnp ~3x faster than the EPnP loop; each further step costs about as much as the
-# whole DLT. Pass refine_steps=2 or 3 where the last 4% of accuracy matters.
+# Default LM steps, measured with benchmarks/bench_dlt.py's data (2 px noise, median
+# corner error in px; OpenCV EPnP / ITERATIVE in brackets):
+#   N=8:   DLT 10.6, 1 step 2.42, 2 steps 1.89, 3 steps 1.76, 5 steps 1.66  (1.63 / 1.57)
+#   N=64:  DLT 4.15, 1 step 0.640, 2 steps 0.587, 3 steps 0.577            (0.585 / 0.559)
+#   N=480: DLT 1.28, 1 step 0.202, 2 steps 0.192, 3 steps 0.190            (0.210 / 0.190)
+# Three chord steps stay within 1.1x EPnP's error at every N and reach the optimum at N=480;
+# each costs a gradient pass (~1/4 of the Hessian pass). Raise it for few points.
 REFINE_STEPS = 3
 _MIN_DEPTH = 1e-6  # mm; keeps the projection finite for points on the camera plane
 

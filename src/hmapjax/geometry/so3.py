@@ -6,6 +6,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hmapjax.geometry.linalg import cofactor3, det3, matmul
 
@@ -53,8 +54,10 @@ def _svd_rotation(A):
 
 
 # Scaled Newton iterations for the polar factor (Higham 1986): quadratic convergence, and
-# with the Frobenius scaling 8 steps reach float32 precision for condition numbers up to
-# 1e6 (tests/test_geometry.py checks it against the SVD).
+# with the Frobenius scaling 8 steps match the SVD to float32 precision for condition
+# numbers up to 1e4 (tests/test_geometry.py). Beyond ~1e5 float32 Newton can converge to a
+# wrong factor, so positive_det=True is for well-conditioned A such as K^-1 P from a DLT
+# (a scaled rotation plus noise, condition ~1).
 POLAR_NEWTON_STEPS = 8
 
 
@@ -66,7 +69,8 @@ def _polar_newton(A):
         d = jnp.where(jnp.abs(d) < tiny, tiny, d)
         nx = jnp.sqrt(jnp.sum(X * X, axis=(-2, -1)))
         ninv = jnp.sqrt(jnp.sum(C * C, axis=(-2, -1))) / jnp.abs(d)  # ||X^-1||_F
-        gamma = jnp.sqrt(ninv / jnp.maximum(nx, tiny))[..., None, None]
+        gamma = jnp.sqrt(ninv / jnp.maximum(nx, tiny))
+        gamma = jnp.where(jnp.isfinite(gamma) & (gamma > 0), gamma, 1.0)[..., None, None]
         X = 0.5 * (gamma * X + C / (gamma * d[..., None, None]))
     return X
 
@@ -75,11 +79,11 @@ def _polar_newton(A):
 def nearest_rotation(A, positive_det=False):
     """The rotation closest to A (...,3,3) in Frobenius norm: U diag(1, 1, det(UV^T)) V^T.
 
-    positive_det=True promises det(A) > 0, where the answer is the orthogonal polar factor,
-    computed by elementwise Newton iterations instead of a batched LAPACK SVD (~5x faster
-    on CPU). Either way the JVP is the polar-decomposition derivative with a safe
-    reciprocal, so gradients stay finite when singular values repeat (A an exact rotation,
-    where jnp.linalg.svd's own JVP divides by zero).
+    positive_det=True promises det(A) > 0 and a condition number below ~1e4, where the
+    answer is the orthogonal polar factor, computed by elementwise Newton iterations instead
+    of a batched LAPACK SVD (~5x faster on CPU). Either way the JVP is the
+    polar-decomposition derivative with a safe reciprocal, so gradients stay finite when
+    singular values repeat (A an exact rotation, where jnp.linalg.svd's JVP divides by 0).
     """
     if positive_det:
         return _polar_newton(A)
@@ -148,7 +152,7 @@ def look_at(centre, target, up=(0.0, 0.0, 1.0)):
     up = jnp.broadcast_to(jnp.asarray(up, centre.dtype), centre.shape)
     z = target - centre
     z = z / jnp.linalg.norm(z, axis=-1, keepdims=True)
-    x = jnp.cross(z, -up)
+    x = jnp.cross(z, up)  # y = z x x then points along -up: image up is world up
     nx = jnp.linalg.norm(x, axis=-1, keepdims=True)
     alt = jnp.cross(z, jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0], z.dtype), z.shape))
     x = jnp.where(nx < 1e-6, alt, x)
@@ -171,7 +175,7 @@ def sample_view_sphere(key, shape, radius, min_elevation=-jnp.pi / 2, max_elevat
     az = jax.random.uniform(k_az, shape, dtype, -jnp.pi, jnp.pi)
     s = jax.random.uniform(k_el, shape, dtype, jnp.sin(min_elevation), jnp.sin(max_elevation))
     el = jnp.arcsin(s)
-    r_lo, r_hi = (radius, radius) if jnp.ndim(radius) == 0 else (radius[0], radius[1])
+    r_lo, r_hi = (radius, radius) if np.ndim(radius) == 0 else (radius[0], radius[1])
     r = jax.random.uniform(k_r, shape, dtype, r_lo, r_hi)
     target = jnp.asarray(target, dtype)
     dirs = jnp.stack([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)], -1)
