@@ -36,5 +36,6 @@ def get_config(arg=None):
 
 
 def sweep():
-    """Learning rates to compare (one run each; a vmapped sweep arrives with train/sweep)."""
+    """Learning rates to compare: `train.sweep.run_sweep(get_config(), sweep())` trains them
+    in one vmapped program (or one run each with `hmapjax train`)."""
     return [{"optimizer.learning_rate": lr} for lr in (0.003, 0.01, 0.03)]

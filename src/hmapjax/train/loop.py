@@ -121,7 +121,7 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
+def check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
     """Refuse a workdir that holds a run of another config; else (re)write config.json."""
     saved, source = None, None
     cfg_path = workdir / "config.json"
@@ -160,7 +160,7 @@ def _cut_log(path: Path, step: int) -> None:
     _write_atomic(path, "".join(f"{line}\n" for line in keep))
 
 
-def _jsonable(x):
+def jsonable(x):
     x = float(x)
     return x if math.isfinite(x) else None  # JSON has no NaN: null
 
@@ -173,7 +173,7 @@ def _build(config):
     return get_task(config), tx, lr_fn
 
 
-def _state_maker(task, config, tx):
+def state_maker(task, config, tx):
     """(graphdef, make_state): make_state() -> the TrainState at step 0, to run under jit
     (one program rather than one per initialiser op) or eval_shape."""
     abstract = nnx.eval_shape(lambda: task.init_model(config, nnx.Rngs(0)))
@@ -197,7 +197,7 @@ def restore_model(workdir, *, best: bool = False, config=None):
         config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
     config = resolve_config(config)
     task, tx, _ = _build(config)
-    graphdef, make_state = _state_maker(task, config, tx)
+    graphdef, make_state = state_maker(task, config, tx)
     target = ckpt.abstract_like(jax.eval_shape(make_state),
                                 sharding.replicated(sharding.data_mesh()))
     with ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
@@ -226,7 +226,7 @@ def train(config, workdir) -> TrainResult:
     ckpts = ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
                              best_metric=config.best_metric or None, best_mode=config.best_mode)
     try:
-        _check_workdir(config, workdir, ckpts)
+        check_workdir(config, workdir, ckpts)
         if callable(getattr(task, "prepare", None)):
             task.prepare(config, workdir)
         return _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead)
@@ -243,7 +243,7 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
         lambda: task.batch(config, step_keys(config.seed, jnp.int32(0))[0], jnp.int32(0)))
     sharding.check_batch(shapes, mesh, config.batch_size)
 
-    graphdef, make_state = _state_maker(task, config, tx)
+    graphdef, make_state = state_maker(task, config, tx)
     start, state = ckpts.restore_latest(
         ckpt.abstract_like(jax.eval_shape(make_state), repl))
     if state is None:  # a fresh run: initialise on device, in one compiled program
@@ -290,7 +290,7 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
                               f"metrics task {config.task!r} evaluates: {sorted(result)}")
         last_eval = (step, result)
         evals.append({"step": step, "eval": result})
-        write({"step": step, "eval": {k: _jsonable(v) for k, v in result.items()}})
+        write({"step": step, "eval": {k: jsonable(v) for k, v in result.items()}})
         return result
 
     bar = tqdm(total=config.steps, initial=start, disable=not (config.progress and lead),
@@ -317,10 +317,10 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
                     if k == "skipped":
                         record[k] = int(vals.sum())
                     elif k == "lr":
-                        record[k] = _jsonable(vals[-1])
+                        record[k] = jsonable(vals[-1])
                     else:  # means over the applied steps (a skipped step's loss is NaN)
                         ok = np.isfinite(vals)
-                        record[k] = _jsonable(vals[ok].mean()) if ok.any() else None
+                        record[k] = jsonable(vals[ok].mean()) if ok.any() else None
                 record["skipped_total"] = int(state.skipped)
                 record["steps_per_s"] = round((done - s_last) / max(now - t_last, 1e-9), 2)
                 t_last, s_last = now, done

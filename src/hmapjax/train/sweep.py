@@ -72,7 +72,7 @@ from flax import nnx
 
 from hmapjax import ckpt
 from hmapjax.train.config import ConfigError, apply_overrides, to_flat_dict
-from hmapjax.train.loop import _check_workdir, _jsonable, _state_maker, resolve_config
+from hmapjax.train.loop import check_workdir, jsonable, resolve_config, state_maker
 from hmapjax.train.steps import TrainState, make_optimizer, make_train_step, step_keys
 from hmapjax.train.tasks import get_task
 
@@ -177,7 +177,7 @@ def init_members(task, configs):
     graphdef, makers, tx0, lr_fn0 = None, [], None, None
     for k, config in enumerate(configs):
         tx, lr_fn = make_optimizer(config.optimizer, config.steps)
-        g, make_state = _state_maker(task, config, tx)
+        g, make_state = state_maker(task, config, tx)
         if graphdef is None:
             graphdef, tx0, lr_fn0 = g, tx, lr_fn
         elif g != graphdef:
@@ -280,10 +280,10 @@ def _records(host: list[dict], done: int, skipped_total, steps_per_s: float) -> 
             if name == "skipped":
                 rec[name] = int(col.sum())
             elif name == "lr":
-                rec[name] = _jsonable(col[-1])
+                rec[name] = jsonable(col[-1])
             else:
                 ok = np.isfinite(col)
-                rec[name] = _jsonable(col[ok].mean()) if ok.any() else None
+                rec[name] = jsonable(col[ok].mean()) if ok.any() else None
         rec["skipped_total"] = int(skipped_total[k])
         rec["steps_per_s"] = round(steps_per_s, 2)
         out.append(rec)
@@ -303,7 +303,7 @@ def _member_dirs(stack, workdir, configs, idx):
         c = stack.enter_context(ckpt.Checkpoints(d / "checkpoints", keep=config.keep,
                                                  best_metric=config.best_metric or None,
                                                  best_mode=config.best_mode))
-        _check_workdir(config, d, c)
+        check_workdir(config, d, c)
         if c.latest_step() is not None:
             raise ConfigError(f"{d} holds checkpoints (step {c.latest_step()}); run_sweep "
                               f"does not resume: continue it with `hmapjax train --workdir "
@@ -360,7 +360,7 @@ def _run_group(configs, idx, task, workdir, evaluate, batches, desc):
                     nnx.merge(graphdef, st.params, st.rest), c).items()}
                 if files[k] is not None:
                     files[k].write(json.dumps({"step": c.steps, "eval": {
-                        n: _jsonable(v) for n, v in evals[k].items()}}) + "\n")
+                        n: jsonable(v) for n, v in evals[k].items()}}) + "\n")
             if ckpts[k] is not None:
                 metrics = evals[k] if evals[k] and (not c.best_metric
                                                     or c.best_metric in evals[k]) else None
