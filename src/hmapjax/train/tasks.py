@@ -146,7 +146,14 @@ def _corrnet_task(config):
     return CorrNetTask(config)
 
 
-TASKS = {"toy": ToyTask, "heatmap": _heatmap_task, "corrnet": _corrnet_task}
+def _grouping_task(config):
+    from hmapjax.train.grouping_task import GroupingTask
+
+    return GroupingTask(config)
+
+
+TASKS = {"toy": ToyTask, "heatmap": _heatmap_task, "corrnet": _corrnet_task,
+         "grouping": _grouping_task}
 
 
 def get_task(config):
