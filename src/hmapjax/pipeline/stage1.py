@@ -6,18 +6,30 @@ random (as DeepHMap samples them, keys explicit) or a regular grid (deterministi
 every part of the window is seen equally); both are static-shape.
 
 `apply(patches (n,P,P,3), offsets (n,2) int32) -> (n,S,S,8)` is the network as a pure
-function (e.g. the hourglass merged from its nnx state inside a jit), so this module knows
-nothing of parameters or checkpoints.
+function (e.g. the hourglass merged from its nnx state inside a jit), so window_heatmaps
+knows nothing of parameters or checkpoints; merged_heatmaps runs an nnx (graphdef, state)
+split over many windows in fixed-size chunks.
+
+The back-end (pipeline/backend.py) works on BACKEND_SIZE = 128 px windows, the paper's, so
+its radii (POI R = 10 px, the 10 px FPS criterion) and the PG grid keep their meaning
+whatever the stage-1 window: `to_backend_size` resizes a smaller stage-1 output (the CPU
+`tiny` hourglass makes 64 px maps) and rescales the window map A to match.
 """
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
 from hmapjax.data.heatmaps import merge_heatmaps
 from hmapjax.data.patches import sample_patches
+
+BACKEND_SIZE = 128
+"""Window side (px) the back-end works at (the paper's window)."""
 
 
 def grid_offsets(window_size: int, patch_size: int, n: int) -> np.ndarray:
@@ -53,3 +65,49 @@ def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: s
     else:
         raise ValueError(f"unknown patch sampling mode {mode!r}; use 'random' or 'grid'")
     return merge_heatmaps(apply(patches, offsets))
+
+
+@partial(jax.jit, static_argnums=(0, 3, 4, 5))
+def _merged_chunk(graphdef, state, images, n_patches, patch_size, mode, key):
+    def apply(patches, offsets):
+        return nnx.merge(graphdef, state)(patches, offsets, train=False)
+
+    keys = jax.random.split(key, images.shape[0])
+    return jax.vmap(lambda w, k: window_heatmaps(apply, k, w, n_patches, patch_size, mode))(
+        images, keys)
+
+
+def merged_heatmaps(graphdef, state, images, n_patches: int, patch_size: int,
+                    mode: str = "grid", chunk: int = 8, seed: int = 0):
+    """Merged heatmaps (W,S,S,8) of windows (W,S,S,3) by the stage-1 network (graphdef,
+    state) = nnx.split(hourglass), `chunk` windows per call (one compiled shape: the last
+    chunk is padded; memory chunk x n_patches x S x S x 8 floats). Random mode draws chunk
+    i's patches from fold_in(PRNGKey(seed), i)."""
+    parts = []
+    chunk = max(1, min(chunk, len(images)))  # one window alone is not padded to a chunk
+    for i in range(0, len(images), chunk):
+        ims = images[i:i + chunk]
+        if len(ims) < chunk:
+            ims = jnp.concatenate([ims, jnp.zeros((chunk - len(ims),) + ims.shape[1:],
+                                                  ims.dtype)])
+        out = _merged_chunk(graphdef, state, jnp.asarray(ims), n_patches, patch_size, mode,
+                            jax.random.fold_in(jax.random.PRNGKey(seed), i))
+        parts.append(out[:len(images) - i])
+    return jnp.concatenate(parts)
+
+
+def to_backend_size(heatmaps, A, size: int = BACKEND_SIZE):
+    """(heatmaps (...,size,size,C), A') for stage-1 heatmaps (...,S,S,C) of windows with
+    image -> window maps A (...,3,3). Bilinear resize with half-pixel centres (pixel u of
+    the S-window covers [u - 0.5, u + 0.5], so u' = u * size / S + (size / S - 1) / 2) and
+    A' = D @ A with D that same map; values keep their scale (max stays ~1). Identity
+    when S == size."""
+    S = heatmaps.shape[-2]
+    if S == size:
+        return heatmaps, A
+    f = size / S
+    out = jax.image.resize(heatmaps, heatmaps.shape[:-3] + (size, size, heatmaps.shape[-1]),
+                           "linear")
+    D = jnp.asarray([[f, 0.0, (f - 1) / 2], [0.0, f, (f - 1) / 2], [0.0, 0.0, 1.0]],
+                    jnp.float32)
+    return out, D @ jnp.asarray(A, jnp.float32)

@@ -13,7 +13,6 @@ max + PnP / RANSAC pose accuracies (pipeline/evaluate.py).
 
 from __future__ import annotations
 
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -30,7 +29,7 @@ from hmapjax.data.patches import patch_target_mask, sample_patches
 from hmapjax.models.augment import augment, augment_config
 from hmapjax.models.hourglass import Hourglass, heatmap_loss, hourglass_config
 from hmapjax.pipeline import evaluate as ev
-from hmapjax.pipeline.stage1 import window_heatmaps
+from hmapjax.pipeline.stage1 import merged_heatmaps
 
 
 def heatmap_defaults() -> ml_collections.ConfigDict:
@@ -121,35 +120,10 @@ class HeatmapTask:
         state = jax.tree.map(jnp.copy, state)  # the next train step donates the original
         out = {}
         for name, win in self.eval_sets:
-            hm = _merged(graphdef, state, win.images, self.hc.eval_patches, self.net.patch_size,
-                         self.hc.eval_mode)
+            hm = merged_heatmaps(graphdef, state, win.images, self.hc.eval_patches,
+                                 self.net.patch_size, self.hc.eval_mode)
             out.update(score_windows(hm, win, self.model_info, self.net.heatmap_size, name))
         return out
-
-
-@partial(jax.jit, static_argnums=(0, 3, 4, 5))
-def _merged_chunk(graphdef, state, images, n_patches, patch_size, mode, key):
-    def apply(patches, offsets):
-        return nnx.merge(graphdef, state)(patches, offsets, train=False)
-
-    keys = jax.random.split(key, images.shape[0])
-    return jax.vmap(lambda w, k: window_heatmaps(apply, k, w, n_patches, patch_size, mode))(
-        images, keys)
-
-
-def _merged(graphdef, state, images, n_patches, patch_size, mode, chunk=8):
-    """Merged heatmaps of windows (W,S,S,3), `chunk` windows per call (memory: chunk x
-    n_patches x S x S x 8 floats)."""
-    parts = []
-    for i in range(0, len(images), chunk):
-        ims = images[i:i + chunk]
-        if len(ims) < chunk:  # pad the last chunk: one compiled shape
-            ims = jnp.concatenate([ims, jnp.zeros((chunk - len(ims),) + ims.shape[1:],
-                                                  ims.dtype)])
-        out = _merged_chunk(graphdef, state, ims, n_patches, patch_size, mode,
-                            jax.random.PRNGKey(i))
-        parts.append(out[:len(images) - i])
-    return jnp.concatenate(parts)
 
 
 def score_windows(heatmaps, win, model, size, prefix=""):

@@ -1,0 +1,184 @@
+"""The back-end of DeepHMap++ as one pure function: merged heatmaps -> grouping -> hypothesis
+pool -> scoring -> pose (paper fig. 1, sec. 3.2-3.4), over a batch of windows.
+
+    grouping  "max"  the per-channel global max (DeepHMap, eq. 1; models.grouping.max_select)
+              "pg"   a projection-grouping network's peak, snapped to the nearest local max
+                     of the merged heatmap (eq. 2-3; models.grouping.select_peaks)
+    scoring   "ransac"   OpenCV solvePnPRansac on the pool (DeepHMap; host side)
+              "dlt"      the unweighted DLT + refinement on every valid hypothesis
+              "corrnet"  CorrNet's weights, weighted PnP on the top-weighted ones (sec. 3.3)
+
+Every (grouping, scoring) pair is a method; METHODS names the ones the paper compares.
+`backend_fn(grouping, scoring, ...)` returns a jitted function of a whole batch of windows
+(vmapped inside: one compile per batch shape, no host round-trip); "ransac" is the one
+scorer that is not jnp (OpenCV), so the jitted part returns the pool and `run_backend`
+finishes on the host. Inputs are in the image's frame: the pool's window pixels are
+mapped through A^-1 and posed with the image's K, so a window's scale does not matter.
+
+Windows are BACKEND_SIZE (128) px, the paper's: radii and thresholds are in those pixels
+(pipeline.stage1.to_backend_size resizes a smaller stage-1 output).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from hmapjax.geometry.pnp import REFINE_STEPS
+from hmapjax.models import corrnet as corrnet_lib
+from hmapjax.models import grouping as grouping_lib
+from hmapjax.pipeline import hypotheses
+from hmapjax.pipeline.baselines import dlt_all, ransac_pnp
+
+GROUPINGS = ("max", "pg")
+SCORINGS = ("ransac", "dlt", "corrnet", "corrnet_nocc")
+
+
+class Method(NamedTuple):
+    grouping: str
+    scoring: str
+    label: str  # as the tables print it
+
+
+METHODS = {
+    # name (file-name safe: BOP result files are METHOD_DATASET-SPLIT.csv, no '_' allowed)
+    "deephmap": Method("max", "ransac", "DeepHMap (max + RANSAC)"),
+    "max-dlt": Method("max", "dlt", "max + DLT"),
+    "max-corrnet": Method("max", "corrnet", "max + CorrNet"),
+    "pg-ransac": Method("pg", "ransac", "PG + RANSAC"),
+    "pg-corrnet-nocc": Method("pg", "corrnet_nocc", "PG + CorrNet w/o CC"),
+    "deephmappp": Method("pg", "corrnet", "DeepHMap++ (PG + CorrNet)"),
+}
+"""The methods by name. DeepHMap is max + RANSAC; DeepHMap++ is PG + CorrNet (sec. 4)."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """The back-end's settings (window px of a BACKEND_SIZE window).
+
+    radius, n_per_channel, threshold: the hypothesis pool (pipeline.hypotheses: the paper's
+      R = 10 px, N_ch = 60, and the 0.1 confidence floor).
+    peak_threshold: a channel whose selected peak is below this has no corner (occluded);
+      its cluster is masked (0.1, the same floor).
+    top_fraction: CorrNet's pose uses this share of the pool by weight (None: the
+      CorrNet config's).
+    """
+
+    radius: float = hypotheses.RADIUS_PX
+    n_per_channel: int = hypotheses.N_PER_CHANNEL
+    threshold: float = hypotheses.THRESHOLD
+    peak_threshold: float = 0.1
+    top_fraction: float | None = None
+
+
+@struct.dataclass
+class Net:
+    """A learned stage as the back-end uses it: the nnx state (arrays, traced) with its
+    graphdef and model config (static: part of the compiled program's key)."""
+
+    state: Any
+    graphdef: Any = struct.field(pytree_node=False)
+    config: Any = struct.field(pytree_node=False)
+
+    @classmethod
+    def of(cls, model: nnx.Module, config) -> Net:
+        graphdef, state = nnx.split(model)
+        return cls(state, graphdef, config)
+
+
+def methods_for(stages) -> list[str]:
+    """The methods that run with the learned stages `stages` (a subset of 'grouping',
+    'corrnet', 'corrnet_nocc'; stage 1 is always needed): max, RANSAC and DLT need none."""
+    have = {"max", "ransac", "dlt"} | {"pg" if s == "grouping" else s for s in stages}
+    return [k for k, m in METHODS.items() if m.grouping in have and m.scoring in have]
+
+
+def check_method(name: str, available=None) -> Method:
+    """The Method called `name`, or a ValueError listing the known (or available) ones."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    if available is not None and name not in available:
+        raise ValueError(f"method {name!r} needs a stage this run lacks; available: "
+                         f"{', '.join(available) or 'none'}")
+    return METHODS[name]
+
+
+def _select(grouping, pg, heatmaps, peak_threshold):
+    if grouping == "max":
+        return grouping_lib.max_select(heatmaps, threshold=peak_threshold)
+    model = nnx.merge(pg.graphdef, pg.state)
+    probs = grouping_lib.grouping_probs(model(heatmaps, train=False), pg.config.softmax)
+    return {**grouping_lib.select_peaks(probs, heatmaps, threshold=peak_threshold,
+                                        theta=model.stn_theta()), "probs": probs}
+
+
+def _score_jnp(scoring, net, c, corr, K, box):
+    valid = corr["valid"]
+    if scoring == "dlt":
+        return dlt_all(corr["uv_image"], corr["xyz"], valid, K, refine_steps=REFINE_STEPS)
+    feats = corrnet_lib.corrnet_features(
+        corr["uv_image"], corr["xyz"], valid, box["centre"], box["scale"],
+        corr["confidence"] if net.config.use_confidence else None, config=net.config)
+    logits = nnx.merge(net.graphdef, net.state)(feats, valid, train=False)
+    w = corrnet_lib.weights_from_logits(logits, valid)
+    frac = net.config.top_fraction if c.top_fraction is None else c.top_fraction
+    R, t, ok = corrnet_lib.corrnet_pose(w, corr["uv_image"], corr["xyz"], valid, K, frac)
+    return R, t, ok, w
+
+
+@partial(jax.jit, static_argnames=("grouping", "scoring", "config"))
+def _backend(key, heatmaps, A, K, corners, grouping, scoring, config, pg, net):
+    W = heatmaps.shape[0]
+    sel = _select(grouping, pg, heatmaps, config.peak_threshold)
+    pool = jax.vmap(lambda k, h, p, v: hypotheses.hypothesis_pool(
+        k, h, p, config.radius, config.n_per_channel, config.threshold, peak_valid=v))(
+            jax.random.split(key, W), heatmaps, sel["uv"], sel["valid"])
+    corr = hypotheses.pool_correspondences(pool, A, corners)
+    box = {"centre": 0.5 * (corners[:, 0] + corners[:, 7]),
+           "scale": 0.5 * jnp.linalg.norm(corners[:, 7] - corners[:, 0], axis=-1)}
+    out = {"selection": sel, "pool": corr}
+    if scoring != "ransac":
+        R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, box)
+        out.update(R=R, t=t, ok=ok)
+        if w:
+            out["weights"] = w[0]
+    return out
+
+
+def run_backend(key, heatmaps, A, K, corners, method: str, *, pg: Net | None = None,
+                corrnet: Net | None = None, corrnet_nocc: Net | None = None,
+                config: BackendConfig = BackendConfig()) -> dict:
+    """Poses of a batch of windows by one method.
+
+    key: a jax.random key (the pool's sampling); heatmaps (W,S,S,8) merged stage-1
+    heatmaps of BACKEND_SIZE windows; A (W,3,3) image -> window maps; K (W,3,3) the
+    images' cameras; corners (W,8,3) or (8,3) the objects' box corners (mm). pg / corrnet
+    / corrnet_nocc: the learned stages the method needs (Net). -> dict of numpy arrays:
+    R (W,3,3), t (W,3), ok (W,) bool, selection {uv (W,8,2) window px, valid, score}
+    (+ probs for PG), pool (uv_image, xyz, valid, confidence, ...), weights (CorrNet).
+    """
+    m = check_method(method)
+    needed = {"pg": pg, "corrnet": corrnet, "corrnet_nocc": corrnet_nocc}
+    if m.grouping == "pg" and pg is None:
+        raise ValueError(f"method {method!r} needs a PG model (pg=)")
+    net = needed.get(m.scoring)
+    if m.scoring.startswith("corrnet") and net is None:
+        raise ValueError(f"method {method!r} needs a {m.scoring} model ({m.scoring}=)")
+    heatmaps = jnp.asarray(heatmaps, jnp.float32)
+    corners = jnp.broadcast_to(jnp.asarray(corners, jnp.float32),
+                               (heatmaps.shape[0], 8, 3))
+    out = jax.device_get(_backend(key, heatmaps, jnp.asarray(A, jnp.float32),
+                                  jnp.asarray(K, jnp.float32), corners, m.grouping,
+                                  m.scoring if m.scoring in ("ransac", "dlt") else "corrnet",
+                                  config, pg if m.grouping == "pg" else None, net))
+    if m.scoring == "ransac":
+        p = out["pool"]
+        R, t, ok, _ = ransac_pnp(p["uv_image"], p["xyz"], p["valid"], np.asarray(K))
+        out.update(R=R, t=t, ok=ok)
+    return out
