@@ -340,7 +340,7 @@ def top_weight_mask(weights, valid, top_fraction, min_points=6):
 
 
 def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_fraction,
-                 refine_steps=REFINE_STEPS):
+                 refine_steps=REFINE_STEPS, method="inverse"):
     """Pose from CorrNet's weights: geometry.solve_pnp_with_info on the top-weighted
     correspondences (top_weight_mask), each keeping its weight.
 
@@ -348,11 +348,11 @@ def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_frac
     K, or image uv with the image's K), xyz (...,N,3), valid (...,N) bool, K (...,3,3)
     -> R (...,3,3), t (...,3), ok (...,) bool. ok is False for degenerate input (fewer than
     6 distinct selected 3-D points, a degenerate DLT); R, t are then finite but
-    meaningless.
+    meaningless. method: the DLT's eigen-solver (geometry.linalg.smallest_eigenvector).
     """
     sel = top_weight_mask(weights, valid, top_fraction)
     w = jnp.where(sel, weights, 0.0)
-    R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps)
+    R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
     ok = info["valid"] & (distinct_points(xyz, sel) >= 6)
     R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=R.dtype))
     t = jnp.where(jnp.isfinite(t), t, 0.0)

@@ -68,6 +68,10 @@ class BackendConfig:
       its cluster is masked (0.1, the same floor).
     top_fraction: CorrNet's pose uses this share of the pool by weight (None: the
       CorrNet config's).
+    solver: the DLT's eigen-solver (geometry.linalg.smallest_eigenvector). "eigh" here:
+      the back-end takes no gradients, and on a CPU the default "inverse" (an unrolled
+      Cholesky, fast to run and to differentiate) compiles ~15x slower (42 s vs 2.8 s
+      measured on the 2-core machine), for each method's program.
     """
 
     radius: float = hypotheses.RADIUS_PX
@@ -75,6 +79,7 @@ class BackendConfig:
     threshold: float = hypotheses.THRESHOLD
     peak_threshold: float = 0.1
     top_fraction: float | None = None
+    solver: str = "eigh"
 
 
 @struct.dataclass
@@ -121,14 +126,16 @@ def _select(grouping, pg, heatmaps, peak_threshold):
 def _score_jnp(scoring, net, c, corr, K, box):
     valid = corr["valid"]
     if scoring == "dlt":
-        return dlt_all(corr["uv_image"], corr["xyz"], valid, K, refine_steps=REFINE_STEPS)
+        return dlt_all(corr["uv_image"], corr["xyz"], valid, K, refine_steps=REFINE_STEPS,
+                       method=c.solver)
     feats = corrnet_lib.corrnet_features(
         corr["uv_image"], corr["xyz"], valid, box["centre"], box["scale"],
         corr["confidence"] if net.config.use_confidence else None, config=net.config)
     logits = nnx.merge(net.graphdef, net.state)(feats, valid, train=False)
     w = corrnet_lib.weights_from_logits(logits, valid)
     frac = net.config.top_fraction if c.top_fraction is None else c.top_fraction
-    R, t, ok = corrnet_lib.corrnet_pose(w, corr["uv_image"], corr["xyz"], valid, K, frac)
+    R, t, ok = corrnet_lib.corrnet_pose(w, corr["uv_image"], corr["xyz"], valid, K, frac,
+                                        method=c.solver)
     return R, t, ok, w
 
 

@@ -73,17 +73,18 @@ def ransac_pnp(uv, xyz, valid, K, iterations=RANSAC_ITERATIONS, reproj_px=RANSAC
     return R, t, ok, inliers
 
 
-def dlt_all(uv, xyz, valid, K, refine_steps=0):
+def dlt_all(uv, xyz, valid, K, refine_steps=0, method="inverse"):
     """Unweighted DLT + decomposition (geometry.solve_pnp_with_info with weight 1 on every
     valid hypothesis) in jnp: jit/vmap-safe. refine_steps=0 (default) is the algebraic DLT
     alone, which with a pool's 8 distinct 3-D points is noise-sensitive (geometry.pnp:
     10.6 px median corner error at 2 px noise, 1.8 px after 3 LM steps); pass
     refine_steps=geometry.pnp.REFINE_STEPS to compare with corrnet_pose on equal terms
     (same solver, uniform weights).
+    method: the DLT's eigen-solver (geometry.linalg.smallest_eigenvector).
     -> R (...,3,3), t (...,3), ok (...,) bool (False for fewer than 6 distinct valid 3-D
     points or a degenerate system)."""
     dtype = jnp.result_type(uv, xyz, K)
     w = jnp.asarray(valid, bool).astype(dtype)
-    R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps)
+    R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
     ok = info["valid"] & (distinct_points(xyz, jnp.asarray(valid, bool)) >= MIN_POINTS)
     return R, t, ok

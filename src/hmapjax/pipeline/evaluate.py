@@ -23,12 +23,15 @@ from hmapjax import geometry, metrics
 from hmapjax.data import bop
 from hmapjax.data.heatmaps import global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
+from hmapjax.geometry.pnp import REFINE_STEPS
 from hmapjax.pipeline.baselines import ransac_pnp
 
 PEAK_MIN_SCORE = 0.1  # a channel whose maximum is below this has no peak (occluded corner)
 RANSAC_TOP_K = 10  # pixels per channel handed to RANSAC (DeepHMap's RANSAC variant)
 RANSAC_ITERATIONS = 500
 RANSAC_REPROJ_PX = 5.0  # inlier threshold in image px, the 2-D projection metric's 5 px
+_solve_pnp = jax.jit(geometry.solve_pnp_with_info, static_argnums=(4, 5))
+"""One compiled program (eager, the unrolled solver dispatches hundreds of small ops)."""
 
 
 @dataclass
@@ -92,9 +95,9 @@ def max_pnp(heatmaps, win: Windows, corners):
     uv_img = np.asarray(window_to_image(jnp.asarray(uv), jnp.asarray(win.A, jnp.float32)))
     w = (score >= PEAK_MIN_SCORE).astype(np.float32)
     xyz = np.broadcast_to(np.asarray(corners, np.float32), uv.shape[:-1] + (3,))
-    R, t, info = jax.device_get(geometry.solve_pnp_with_info(
+    R, t, info = jax.device_get(_solve_pnp(
         jnp.asarray(uv_img, jnp.float32), jnp.asarray(xyz), jnp.asarray(w),
-        jnp.asarray(win.K, jnp.float32)))
+        jnp.asarray(win.K, jnp.float32), REFINE_STEPS, "eigh"))
     R_cv = np.full_like(win.R, np.nan)
     t_cv = np.full_like(win.t, np.nan)
     for i in range(len(uv)):

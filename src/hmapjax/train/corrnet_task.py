@@ -11,6 +11,8 @@ its top-weighted correspondences, OpenCV RANSAC, and the unweighted DLT + refine
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -75,19 +77,30 @@ class CorrNetTask:
         # Held out: a fixed key no training step uses, the set kind of this run.
         b = jax.device_get(self._sets(jax.random.PRNGKey(10**6 + 7), self.cc.eval_size,
                                       self.cc.correlation))
-        logits = model(corrnet.batch_features(b, self.net), b["valid"], train=False)
-        w = corrnet.weights_from_logits(logits, b["valid"])
-        out = {}
-        R, t, ok = corrnet.corrnet_pose(w, b["uv"], b["xyz"], b["valid"], b["K"],
-                                        self.net.top_fraction)
-        out.update(_scores("corrnet", R, t, ok, b, self.cc))
+        graphdef, state = nnx.split(model)
+        w, (R, t, ok), dlt = jax.device_get(_eval_poses(graphdef, state, b, self.net))
+        out = _scores("corrnet", R, t, ok, b, self.cc)
         R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
         out.update(_scores("ransac", R, t, ok, b, self.cc))
-        R, t, ok = dlt_all(b["uv"], b["xyz"], b["valid"], b["K"], refine_steps=REFINE_STEPS)
-        out.update(_scores("dlt_all", R, t, ok, b, self.cc))
+        out.update(_scores("dlt_all", *dlt, b, self.cc))
         pred = np.asarray(w > 0) & b["valid"]
         out["precision"] = float((pred & b["inlier"]).sum() / max(pred.sum(), 1))
         return out
+
+
+@partial(jax.jit, static_argnums=(0, 3))
+def _eval_poses(graphdef, state, b, net):
+    """CorrNet's weights and pose, and the unweighted DLT + refinement, as one program (run
+    eagerly, the unrolled solvers dispatch hundreds of small compiled ops). eigh solver:
+    no gradients here, and it compiles ~15x faster than the default (BackendConfig)."""
+    model = nnx.merge(graphdef, state)
+    logits = model(corrnet.batch_features(b, net), b["valid"], train=False)
+    w = corrnet.weights_from_logits(logits, b["valid"])
+    pose = corrnet.corrnet_pose(w, b["uv"], b["xyz"], b["valid"], b["K"], net.top_fraction,
+                                method="eigh")
+    dlt = dlt_all(b["uv"], b["xyz"], b["valid"], b["K"], refine_steps=REFINE_STEPS,
+                  method="eigh")
+    return w, pose, dlt
 
 
 def _scores(name, R, t, ok, b, cc):
