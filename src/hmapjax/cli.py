@@ -1,4 +1,4 @@
-"""The `hmapjax` command. Later issues add an eval subcommand here."""
+"""The `hmapjax` command."""
 
 import argparse
 import sys
@@ -93,6 +93,32 @@ def _cmd_train(args):
     return 0
 
 
+def _cmd_eval(args):
+    """Every method a run can do on a BOP split (pipeline/harness.py, pipeline/report.py)."""
+    from hmapjax.pipeline import harness, report
+    from hmapjax.pipeline.backend import methods_for
+    from hmapjax.pipeline.estimator import find_stages
+
+    found = find_stages(args.run)
+    missing = [k for k in ("grouping", "corrnet", "corrnet_nocc") if k not in found]
+    if found["stage1"] and missing:
+        print(f"{args.run}: no {', '.join(missing)} run; the methods that still run: "
+              f"{', '.join(methods_for(k for k in found if k != 'stage1'))}", file=sys.stderr)
+    ev = harness.evaluate(args.run, args.dataset, args.split, methods=args.methods,
+                          max_windows=args.max_windows, progress=not args.quiet,
+                          timings=not args.no_timings)
+    timings = ev.timings_ms
+    out = Path(args.out) if args.out else Path(args.run) / "eval" / report.bop_name(ev)
+    summary = report.write_results(ev, out, timings)
+    print(report.markdown_table(summary["rows"], ev))
+    print(summary["verdict"])
+    if timings:
+        print(report.runtime_table(timings, ev.device))
+    print(f"wrote {out}/ (results.md, results.csv, BOP CSVs, curves.png, overlays.png"
+          f"{', grouping.png' if (out / 'grouping.png').exists() else ''}, summary.json)")
+    return 0
+
+
 def build_parser():
     ap = argparse.ArgumentParser(
         prog="hmapjax",
@@ -145,6 +171,19 @@ def build_parser():
                    help="jax.distributed.initialize() first (multi-host; sets "
                         "config.distributed)")
     p.set_defaults(fn=_cmd_train)
+    p = sub.add_parser("eval", help="evaluate a run folder's stages on a BOP split: BOP "
+                                    "results CSVs, tables, curves, figures, runtimes")
+    p.add_argument("--dataset", required=True, help="BOP dataset root")
+    p.add_argument("--split", default="test")
+    p.add_argument("--run", required=True, help="run folder: stage1/obj_XXXXXX/, grouping/, "
+                                                "corrnet/, corrnet_nocc/ train workdirs")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="methods to run (default: every one the run can do)")
+    p.add_argument("--out", default=None, help="output folder (default RUN/eval/DATASET-SPLIT)")
+    p.add_argument("--max-windows", type=int, default=None, help="windows per object, at most")
+    p.add_argument("--no-timings", action="store_true", help="skip the runtime table")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(fn=_cmd_eval)
     return ap
 
 
@@ -167,6 +206,8 @@ def main(argv=None):
             from hmapjax.train.loop import NonFiniteLossError
 
             errors += (NonFiniteLossError,)
+        if args.command == "eval":  # unknown methods, missing stages or run folders
+            errors += (ValueError, FileNotFoundError, KeyError)
         if isinstance(e, errors):
             print(f"hmapjax: error: {e}", file=sys.stderr)
             return 2

@@ -1,0 +1,299 @@
+"""Image -> poses: the whole DeepHMap++ pipeline behind one object, loaded from run folders.
+
+    est = Estimator.from_run("runs/demo")            # or from_workdirs(stage1={2: dir}, ...)
+    out = est.predict(image, K, obj_ids=[2], boxes={2: bbox_xywh})   # oracle windows
+    out[2]["deephmappp"]["R"], ...["t"], ["score"], ["valid"];  out["timings_ms"]
+
+A run folder holds one train workdir per stage (train/loop.py), found by the task in its
+config.json: `stage1/obj_XXXXXX/` (task heatmap, one per object, sec. 3.4), `grouping/`
+(task grouping: PG), `corrnet/` and `corrnet_nocc/` (task corrnet, with and without
+correlation constraints). Any stage may be missing; `available_methods` says which
+back-end methods (pipeline.backend.METHODS) the loaded stages can run, and
+`missing_stages` what is absent. Each stage is restored from its latest checkpoint (every
+config ends its schedule there).
+
+Windows (sec. 3.1): a given box (e.g. the GT bbox_obj in oracle mode; every report must
+say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; without a
+box, `search_window` slides windows over the frame (the paper's 640 x 480 sliding-window
+mode) at the sizes the object would have at a few depths, and keeps the one whose merged
+heatmaps have the strongest per-channel peaks.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmapjax.data import bop
+from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
+from hmapjax.pipeline import backend as be
+from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
+
+STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
+               "corrnet_nocc": "corrnet"}
+SEARCH_DEPTHS_MM = (600.0, 850.0, 1150.0)
+"""Sliding-window search: object depths whose window sizes are tried (LineMOD's range)."""
+SEARCH_PATCHES = 16
+"""Patches per candidate window in the search (a 4 x 4 grid): enough to see peaks form,
+a quarter of the final merge's cost."""
+
+
+@dataclass
+class Stage1:
+    """One object's stage-1 network and how its windows are cut and merged."""
+
+    net: be.Net
+    n_patches: int
+    mode: str
+    workdir: str = ""
+    step: int = 0
+
+    @property
+    def size(self) -> int:
+        return self.net.config.heatmap_size
+
+
+@dataclass
+class Estimator:
+    stage1: dict[int, Stage1]
+    models_info: dict[int, bop.ModelInfo]
+    pg: be.Net | None = None
+    corrnet: be.Net | None = None
+    corrnet_nocc: be.Net | None = None
+    config: be.BackendConfig = field(default_factory=be.BackendConfig)
+    sources: dict = field(default_factory=dict)  # stage -> "workdir @ step"
+
+    # -- loading ----------------------------------------------------------------------------
+    @classmethod
+    def from_workdirs(cls, stage1, grouping=None, corrnet=None, corrnet_nocc=None,
+                      models_info=None, config: be.BackendConfig | None = None) -> Estimator:
+        """Restore the stages from their train workdirs. stage1: {obj_id: workdir}, or one
+        workdir (its config's heatmap.obj_id). models_info: {obj_id: ModelInfo} of the data
+        to run on (default: the models of each stage-1 run's own dataset)."""
+        if not isinstance(stage1, dict):
+            cfg = _read_config(stage1)
+            stage1 = {int(cfg["heatmap"]["obj_id"]): stage1}
+        s1, sources = {}, {}
+        info = dict(models_info or {})
+        for obj_id, wd in stage1.items():
+            model, step, cfg = _restore(wd, "heatmap")
+            hc = cfg["heatmap"]
+            s1[int(obj_id)] = Stage1(be.Net.of(model, model.config), int(hc["eval_patches"]),
+                                     hc["eval_mode"], str(wd), step)
+            sources[f"stage1/obj_{int(obj_id):06d}"] = f"{wd} @ step {step}"
+            if int(obj_id) not in info:
+                root = Path(hc["dataset"])
+                info.update(bop.load_models_info(root / "models" / "models_info.json"))
+        nets = {}
+        for name, wd in (("grouping", grouping), ("corrnet", corrnet),
+                         ("corrnet_nocc", corrnet_nocc)):
+            if wd is None:
+                continue
+            model, step, _ = _restore(wd, STAGE_TASKS[name])
+            nets[name] = be.Net.of(model, model.config)
+            sources[name] = f"{wd} @ step {step}"
+        return cls(s1, info, nets.get("grouping"), nets.get("corrnet"),
+                   nets.get("corrnet_nocc"), config or be.BackendConfig(), sources)
+
+    @classmethod
+    def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
+        """Every stage found in a run folder (module docstring for the layout). Raises
+        FileNotFoundError when it holds no stage-1 run at all."""
+        found = find_stages(run_dir)
+        if not found["stage1"]:
+            raise FileNotFoundError(
+                f"{run_dir}: no stage-1 run (a stage1/obj_XXXXXX/ train workdir of task "
+                f"'heatmap'); nothing can run without one")
+        return cls.from_workdirs(found["stage1"], found.get("grouping"), found.get("corrnet"),
+                                 found.get("corrnet_nocc"), models_info, config)
+
+    # -- what can run -----------------------------------------------------------------------
+    @property
+    def stages(self) -> dict:
+        return {"grouping": self.pg, "corrnet": self.corrnet, "corrnet_nocc": self.corrnet_nocc}
+
+    @property
+    def missing_stages(self) -> list[str]:
+        return [n for n, net in self.stages.items() if net is None]
+
+    @property
+    def available_methods(self) -> list[str]:
+        return be.methods_for([n for n, net in self.stages.items() if net is not None])
+
+    def nets(self) -> dict:
+        return {"pg": self.pg, "corrnet": self.corrnet, "corrnet_nocc": self.corrnet_nocc}
+
+    # -- stages -----------------------------------------------------------------------------
+    def windows(self, image, K, obj_id: int, boxes):
+        """Windows (W,S,S,3) and their image -> window maps A (W,3,3) from bboxes (W,4)
+        xywh in image px (squared and scaled by DEFAULT_SCALE, as in training)."""
+        s1 = self._stage1(obj_id)
+        img = _float_image(image)
+        out = [crop_window(img, square_box(np.asarray(b, np.float64), DEFAULT_SCALE),
+                           jnp.asarray(K, jnp.float32), size=s1.size) for b in boxes]
+        return (jnp.stack([o["image"] for o in out]),
+                jnp.stack([jnp.asarray(o["A"], jnp.float32) for o in out]))
+
+    def heatmaps(self, obj_id: int, windows, A, n_patches=None):
+        """Merged heatmaps at the back-end's size (W,128,128,8) and the matching maps A."""
+        s1 = self._stage1(obj_id)
+        hm = merged_heatmaps(s1.net.graphdef, s1.net.state, windows,
+                             n_patches or s1.n_patches, s1.net.config.patch_size, s1.mode)
+        return to_backend_size(hm, A)
+
+    def search_window(self, image, K, obj_id: int, depths=SEARCH_DEPTHS_MM):
+        """The sliding-window search: (bbox xywh, score). Candidate boxes of side
+        f * diameter / z for each depth z (the object's size there), stride a third of
+        the side, over the whole frame; each merged from SEARCH_PATCHES patches; the
+        score is the sum over channels of the merged maximum (every corner found)."""
+        H, W = np.asarray(image).shape[:2]
+        info = self.models_info[obj_id]
+        diameter = info.diameter or float(np.linalg.norm(info.sizes))
+        f = float(np.sqrt(K[0][0] * K[1][1]))
+        boxes = []
+        for z in depths:
+            side = f * diameter / z  # the bbox; windows() scales it by DEFAULT_SCALE
+            step = max(side / 3.0, 4.0)
+            for y in np.arange(0.0, max(H - side, 0.0) + 1.0, step):
+                for x in np.arange(0.0, max(W - side, 0.0) + 1.0, step):
+                    boxes.append((x, y, side, side))
+        win, A = self.windows(image, K, obj_id, boxes)
+        hm, _ = self.heatmaps(obj_id, win, A, n_patches=SEARCH_PATCHES)
+        score = np.asarray(jnp.max(hm, axis=(1, 2)).sum(-1))
+        best = int(np.argmax(score))
+        return np.asarray(boxes[best]), float(score[best])
+
+    # -- the pipeline -----------------------------------------------------------------------
+    def predict(self, image, K, obj_ids, boxes=None, methods=None, seed: int = 0) -> dict:
+        """Poses of the objects in one image.
+
+        image (H,W,3) uint8 or float in [0,1]; K (3,3) its camera; obj_ids: objects to
+        find; boxes {obj_id: bbox xywh} (oracle or detector boxes) or None for the
+        sliding-window search; methods: names in backend.METHODS (default: every
+        available one). -> {obj_id: {method: {R (3,3), t (3,) mm, score, valid}}, plus
+        "timings_ms": {stage: ms}}. score is the mean selected-peak confidence (how sure
+        stage 1 and the grouping are); valid False when the pose solve was degenerate.
+        """
+        check_image_camera(image, K)
+        methods = list(methods or self.available_methods)
+        for m in methods:
+            be.check_method(m, self.available_methods)
+        K = np.asarray(K, np.float64)
+        out, times = {}, {}
+        key = jax.random.PRNGKey(seed)
+        for obj_id in obj_ids:
+            t0 = time.perf_counter()
+            if boxes is not None and obj_id in boxes:
+                box = np.asarray(boxes[obj_id], np.float64)
+            else:
+                box, _ = self.search_window(image, K, obj_id)
+            win, A = self.windows(image, K, obj_id, [box])
+            hm, A = self.heatmaps(obj_id, win, A)
+            hm = jax.block_until_ready(hm)
+            times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
+            corners = self.models_info[obj_id].corners
+            res = {}
+            for m in methods:
+                t1 = time.perf_counter()
+                r = be.run_backend(key, hm, A, K[None], corners, m, config=self.config,
+                                   **self.nets())
+                times[m] = times.get(m, 0.0) + 1e3 * (time.perf_counter() - t1)
+                res[m] = {"R": r["R"][0], "t": r["t"][0], "valid": bool(r["ok"][0]),
+                          "score": float(np.mean(r["selection"]["score"][0]))}
+            out[obj_id] = res
+        out["timings_ms"] = times
+        return out
+
+    def _stage1(self, obj_id: int) -> Stage1:
+        if obj_id not in self.stage1:
+            raise KeyError(f"no stage-1 model for object {obj_id} (have "
+                           f"{sorted(self.stage1)})")
+        return self.stage1[obj_id]
+
+
+def check_image_camera(image, K) -> None:
+    """ValueError when K cannot be this image's camera: its principal point outside the
+    image (a K of another resolution, e.g. 640 x 480's for a 320 x 240 frame)."""
+    shape = np.asarray(image).shape
+    if len(shape) != 3 or shape[-1] not in (3, 4):
+        raise ValueError(f"image must be (H, W, 3), got shape {shape}")
+    H, W = shape[:2]
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got shape {K.shape}")
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0.0 <= cx <= W and 0.0 <= cy <= H):
+        raise ValueError(f"K's principal point ({cx:.1f}, {cy:.1f}) lies outside the "
+                         f"{W} x {H} image: K belongs to another image size")
+
+
+def _float_image(image):
+    im = np.asarray(image)[..., :3]
+    return jnp.asarray(im.astype(np.float32) / 255.0 if im.dtype == np.uint8 else im,
+                       jnp.float32)
+
+
+def _read_config(workdir) -> dict:
+    path = Path(workdir) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: not a train workdir")
+    return json.loads(path.read_text())
+
+
+def _restore(workdir, task: str):
+    """(model, step, config dict) of a train workdir's latest checkpoint, checking its
+    task. Checkpoints hold train states, which only train/ can rebuild, hence the import
+    here, at the one place pipeline/ reads a run."""
+    from hmapjax.train.loop import restore_model
+
+    cfg = _read_config(workdir)
+    if cfg.get("task") != task:
+        raise ValueError(f"{workdir}: a run of task {cfg.get('task')!r}, expected {task!r}")
+    model, step = restore_model(workdir)
+    return model, int(step), cfg
+
+
+def find_stages(run_dir) -> dict:
+    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': ..., 'corrnet_nocc':
+    ...} of the train workdirs (holding config.json and checkpoints/) one or two levels
+    under run_dir, classified by task (corrnet by corrnet.correlation). Later duplicates
+    warn and are ignored."""
+    root = Path(run_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"run folder {root} does not exist")
+    found: dict = {"stage1": {}}
+    for cfg_path in sorted(list(root.glob("*/config.json")) + list(root.glob("*/*/config.json"))):
+        wd = cfg_path.parent
+        if not (wd / "checkpoints").is_dir():
+            continue
+        try:
+            cfg = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError:
+            warnings.warn(f"{cfg_path}: not valid JSON, skipped", stacklevel=2)
+            continue
+        task = cfg.get("task")
+        if task == "heatmap":
+            obj = int(cfg["heatmap"]["obj_id"])
+            if obj in found["stage1"]:
+                warnings.warn(f"{wd}: a second stage-1 run of object {obj}, ignored",
+                              stacklevel=2)
+                continue
+            found["stage1"][obj] = wd
+            continue
+        name = {"grouping": "grouping"}.get(task)
+        if task == "corrnet":
+            name = "corrnet" if cfg["corrnet"].get("correlation", True) else "corrnet_nocc"
+        if name is None:
+            continue
+        if name in found:
+            warnings.warn(f"{wd}: a second {name} run, ignored", stacklevel=2)
+            continue
+        found[name] = wd
+    return found

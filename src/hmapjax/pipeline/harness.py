@@ -1,0 +1,247 @@
+"""The evaluation harness behind `hmapjax eval`: a BOP split through every method of a run.
+
+    evaluate(run_dir, dataset_dir, split="test", methods=None, out_dir=None) -> Evaluation
+
+Per object with a stage-1 model (others are skipped with a warning): the oracle windows of
+every instance at least 10% visible (BOP19's targets; the GT bbox_obj, squared and scaled
+as in training: *oracle mode*, stated in every report), stage 1 once, then each method's
+back-end on the same heatmaps (pipeline.backend), scored with ADD(-S) at 0.1 d, the 2-D
+projection metric at 5 px (sec. 4.1) and, for YCB-V-style data, the ADD-S AUC (VOCap,
+0.1 m). pipeline/report.py writes the files.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from hmapjax import metrics
+from hmapjax.data import bop
+from hmapjax.pipeline import backend as be
+from hmapjax.pipeline.estimator import Estimator, check_image_camera
+from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
+
+CHUNK = 16
+"""Windows per back-end call, the last call padded: every split of every dataset runs the
+same compiled shape (compiling the back-end costs far more than a padded chunk)."""
+AUC_MAX_M = 0.1
+"""VOCap's threshold: ADD-S AUC over [0, 0.1 m] (YCB-Video, PoseCNN)."""
+
+
+@dataclass
+class ObjectResult:
+    """One object's windows through every method: errors per window and method."""
+
+    obj_id: int
+    ids: list  # [(scene_id, im_id, gt_idx)]
+    visib: np.ndarray
+    K: np.ndarray
+    R_gt: np.ndarray
+    t_gt: np.ndarray
+    uv_gt: np.ndarray  # (W,8,2) GT corners in BACKEND_SIZE window px
+    heatmaps: np.ndarray | None  # (W,128,128,8) kept only for the figures' windows
+    A: np.ndarray
+    stage1_ms: float  # per window, batched, after compilation
+    poses: dict = field(default_factory=dict)  # method -> {R, t, ok, proj2d_px, add_mm,
+    #                                               adds_mm, selection uv, probs, ms}
+
+
+@dataclass
+class Evaluation:
+    dataset: str  # the folder's name
+    dataset_dir: str
+    split: str
+    run: str
+    methods: list
+    objects: dict  # obj_id -> ObjectResult
+    models: dict  # obj_id -> bop.Model
+    skipped: list  # obj_ids without a stage-1 model
+    sources: dict
+    ycbv_style: bool
+    device: str
+    timings_ms: dict = field(default_factory=dict)  # stage_timings of the first window
+
+
+def check_dataset(root: Path, split: str) -> None:
+    """BOPFormatError naming what is missing when root is not a BOP dataset with split."""
+    root = Path(root)
+    if not root.is_dir():
+        raise bop.BOPFormatError(f"{root}: dataset folder not found")
+    missing = [p for p in ("models/models_info.json", split) if not (root / p).exists()]
+    if missing:
+        raise bop.BOPFormatError(
+            f"{root}: not a BOP dataset: missing {', '.join(missing)} (a BOP folder holds "
+            f"models/models_info.json, models/obj_XXXXXX.ply, camera.json and one folder "
+            f"per split with NNNNNN scene folders)")
+    if not bop.list_scenes(root / split):
+        raise bop.BOPFormatError(f"{root / split}: no scene folders (NNNNNN/) in the split")
+
+
+def _objects_in_split(root: Path, split: str) -> list[int]:
+    objs = set()
+    for sid in bop.list_scenes(root / split):
+        for im in bop.load_scene(bop.scene_path(root, split, sid)).images.values():
+            objs.update(g.obj_id for g in im.gts)
+    return sorted(objs)
+
+
+def _check_image_sizes(root: Path, split: str) -> None:
+    """Each scene's first image against camera.json's size (when there is a camera.json),
+    and its K's principal point against the image: a clear error naming the file."""
+    cam = bop.load_camera(root) if (root / "camera.json").exists() else None
+    for sid in bop.list_scenes(root / split):
+        sdir = bop.scene_path(root, split, sid)
+        scene = bop.load_scene(sdir)
+        if not scene.images:
+            continue
+        im = next(iter(scene.images.values()))
+        rgb = bop.load_image(sdir, im.im_id)
+        where = bop.rgb_path(sdir, im.im_id)
+        if cam is not None and rgb.shape[:2] != (cam.height, cam.width):
+            raise bop.BOPFormatError(
+                f"{where}: image is {rgb.shape[1]} x {rgb.shape[0]} but camera.json says "
+                f"{cam.width} x {cam.height}")
+        try:
+            check_image_camera(rgb, im.K)
+        except ValueError as e:
+            raise bop.BOPFormatError(f"{where} with scene_camera.json's cam_K: {e}") from None
+
+
+def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_windows=None,
+             seed: int = 0, progress: bool = True, keep_heatmaps: int = 8,
+             timings: bool = True) -> Evaluation:
+    """Every method of `methods` (default: all the run can do) on every instance of the
+    split; see the module docstring. Methods the run cannot do raise ValueError naming the
+    missing stage. timings: also measure stage_timings on the first window."""
+    root = Path(dataset_dir)
+    check_dataset(root, split)
+    _check_image_sizes(root, split)
+    info = bop.load_models_info(root / "models" / "models_info.json")
+    est = Estimator.from_run(run_dir, models_info=info)
+    methods = list(methods or est.available_methods)
+    for m in methods:
+        be.check_method(m, est.available_methods)
+    objs = _objects_in_split(root, split)
+    skipped = [o for o in objs if o not in est.stage1]
+    if skipped:
+        warnings.warn(f"{root}: objects {skipped} have no stage-1 model in {run_dir}; "
+                      f"skipped", stacklevel=2)
+    todo = [o for o in objs if o in est.stage1]
+    if not todo:
+        raise bop.BOPFormatError(f"{root / split}: none of its objects {objs} has a stage-1 "
+                                 f"model in {run_dir} (have {sorted(est.stage1)})")
+    models = bop.load_models(root / "models", todo)
+    key = jax.random.PRNGKey(seed)
+    results = {}
+    for obj_id in tqdm(todo, desc="eval objects", disable=not progress):
+        s1 = est.stage1[obj_id]
+        win = oracle_windows(root, obj_id, split, size=s1.size, max_windows=max_windows)
+        W = len(win.ids)
+        A_win = jnp.asarray(win.A, jnp.float32)
+        jax.block_until_ready(est.heatmaps(obj_id, win.images[:8], A_win[:8]))  # compile
+        t0 = time.perf_counter()
+        hm, A = est.heatmaps(obj_id, win.images, A_win)
+        hm = jax.block_until_ready(hm)
+        s1_ms = 1e3 * (time.perf_counter() - t0) / W
+        A_np = np.asarray(A, np.float64)
+        f = hm.shape[1] / s1.size  # stage-1 window px -> back-end window px (to_backend_size)
+        uv_gt = win.uv * f + (f - 1) / 2
+        res = ObjectResult(obj_id, win.ids, win.visib, win.K, win.R, win.t, uv_gt,
+                           np.asarray(hm[:keep_heatmaps]), A_np, s1_ms)
+        corners = info[obj_id].corners
+        model = models[obj_id]
+        chunk = CHUNK
+        pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
+        for m in tqdm(methods, desc=f"obj {obj_id} methods", leave=False,
+                      disable=not progress):
+            run_method(est, m, key, hm[:chunk], A[:chunk], win.K[:chunk], corners,
+                       chunk)  # compile and warm up: the times below are steady-state
+            t1 = time.perf_counter()
+            parts = run_method(est, m, key, hm, A, win.K, corners, chunk)
+            ms = 1e3 * (time.perf_counter() - t1) / W
+            R = np.concatenate([p["R"] for p in parts])
+            t = np.concatenate([p["t"] for p in parts])
+            ok = np.concatenate([p["ok"] for p in parts])
+            s = pose_scores(R, t, ok, win, model)
+            args = [jnp.asarray(a, jnp.float32) for a in (R, t, win.R, win.t)]
+            adds = np.where(ok, np.asarray(metrics.adi(*args, pts)), np.inf)
+            sel = {k: np.concatenate([p["selection"][k] for p in parts])
+                   for k in ("uv", "valid", "score")}
+            res.poses[m] = {"R": R, "t": t, "ok": ok, "proj2d_px": s["proj2d_px"],
+                            "add_mm": s["add_mm"], "adds_mm": adds, "sel_uv": sel["uv"],
+                            "sel_valid": sel["valid"], "score": sel["score"].mean(-1),
+                            "ms": ms,
+                            "probs": (np.asarray(parts[0]["selection"]["probs"][:keep_heatmaps])
+                                      if "probs" in parts[0]["selection"] else None)}
+        results[obj_id] = res
+        if timings and len(results) == 1:
+            stage_ms = stage_timings(est, obj_id, win.images[0], win.A[0], win.K[0])
+    return Evaluation(root.name, str(root), split, str(run_dir), methods, results, models,
+                      skipped, est.sources, "ycbv" in root.name.lower(), _device(),
+                      stage_ms if timings else {})
+
+
+def run_method(est: Estimator, method: str, key, heatmaps, A, K, corners, chunk: int):
+    """run_backend over windows in chunks of `chunk` (the last one padded by repeating its
+    last window, so one compiled shape serves all) -> the list of per-chunk outputs."""
+    W = len(heatmaps)
+    parts = []
+    for i in range(0, W, chunk):
+        idx = np.minimum(np.arange(i, i + chunk), W - 1)
+        r = be.run_backend(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
+                           method, config=est.config, **est.nets())
+        n = min(chunk, W - i)
+        parts.append(jax.tree.map(lambda x, n=n: x[:n], r))
+    return parts
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform} ({d.device_kind})"
+
+
+def _median_ms(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # compile and warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5) -> dict:
+    """Milliseconds per stage for one window (table 4): stage-1 heatmaps of 64 patches,
+    the PG forward pass, hypotheses + CorrNet + pose, and the full pipeline (heatmaps +
+    DeepHMap++'s back-end); the rows whose stage the run lacks are left out. Each is the
+    median of `repeats` runs after a warm-up (compilation not counted)."""
+    window = jnp.asarray(window)[None]
+    A = jnp.asarray(A, jnp.float32)[None]
+    K = np.asarray(K, np.float64)[None]
+    corners = est.models_info[obj_id].corners
+    key = jax.random.PRNGKey(0)
+    hm, A128 = est.heatmaps(obj_id, window, A, n_patches=64)
+    out = {"heatmaps (64 patches)": _median_ms(
+        lambda: est.heatmaps(obj_id, window, A, n_patches=64)[0], repeats)}
+    nets = est.nets()
+    if est.pg is not None:
+        from flax import nnx
+
+        fwd = jax.jit(lambda s, h: nnx.merge(est.pg.graphdef, s)(h, train=False))
+        out["grouping (PG)"] = _median_ms(lambda: fwd(est.pg.state, hm), repeats)
+    if est.corrnet is not None:
+        out["CorrNet + pose"] = _median_ms(lambda: be.run_backend(
+            key, hm, A128, K, corners, "max-corrnet", config=est.config, **nets)["R"],
+            repeats)
+    full = "deephmappp" if "deephmappp" in est.available_methods else "deephmap"
+    out[f"full pipeline ({full})"] = _median_ms(lambda: be.run_backend(
+        key, *est.heatmaps(obj_id, window, A), K, corners, full, config=est.config,
+        **nets)["R"], repeats)
+    return out

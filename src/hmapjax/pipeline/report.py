@@ -1,0 +1,251 @@
+"""Files of an evaluation (pipeline/harness.py), written into one folder:
+
+    METHOD_DATASET-SPLIT.csv   BOP results per method (scene_id,im_id,obj_id,score,R,t,time),
+                               scorable by the BOP toolkit
+    results.md / results.csv   per object and method: ADD(-S) 0.1 d, 2-D projection 5 px
+                               (+ ADD-S AUC for YCB-V-style data), false projection
+                               selections per 100 channels (fig. 4-5), windows, ms per window
+    curves.png                 accuracy vs 2-D projection threshold 0-50 px (fig. 8)
+    grouping.png               merged heatmaps vs PG output for the most occluded windows (fig. 6)
+    overlays.png               frames with GT (colour) and estimated boxes (fig. 9, 10)
+    runtime.md                 per-stage milliseconds on this device (table 4)
+    summary.json               the numbers above, machine-readable
+
+Every file goes to a temporary name and is renamed (data.bop_write.atomic_write).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import cv2
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+
+from hmapjax import viz
+from hmapjax.data import bop
+from hmapjax.data.bop_write import atomic_write, write_results_csv
+from hmapjax.metrics import false_projection_selections
+from hmapjax.pipeline.backend import METHODS
+from hmapjax.pipeline.stage1 import BACKEND_SIZE
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+THRESHOLDS_PX = np.arange(0, 51)
+PAPER_MS = {"heatmaps (64 patches)": "80 (20 in parallel)", "grouping (PG)": "3",
+            "CorrNet + pose": "20", "full pipeline (deephmappp)": "103 (43 in parallel)"}
+"""Table 4 of the paper (GTX 1080 Ti), beside our numbers."""
+
+
+def _text(path: Path, text: str) -> Path:
+    return atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def _png(path: Path, rgb) -> Path:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    return atomic_write(path, lambda f: f.write(buf.tobytes()))
+
+
+def _fig(path: Path, fig) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write(path, lambda f: f.write(buf.getvalue()))
+
+
+def bop_name(ev) -> str:
+    """DATASET-SPLIT with the characters BOP file names cannot hold replaced ('_' splits
+    the method from the dataset)."""
+    return f"{ev.dataset}-{ev.split}".replace("_", "-")
+
+
+def table_rows(ev) -> list[dict]:
+    """One dict per (object, method) and the mean over objects per method."""
+    rows = []
+    for obj_id, r in ev.objects.items():
+        model = ev.models[obj_id]
+        for m in ev.methods:
+            p = r.poses[m]
+            row = {"obj_id": obj_id, "method": m, "label": METHODS[m].label,
+                   "windows": len(r.ids),
+                   "add_0.1d": float(np.mean(p["add_mm"] < 0.1 * model.diameter)),
+                   "proj2d_5px": float(np.mean(p["proj2d_px"] < 5.0)),
+                   "fps": false_selections(p["sel_uv"], r.uv_gt),
+                   "ms_per_window": r.stage1_ms + p["ms"]}
+            if ev.ycbv_style:
+                from hmapjax.metrics import vocap_auc
+
+                row["adds_auc"] = float(vocap_auc(np.minimum(p["adds_mm"] / 1e3, 1e9), 0.1))
+            rows.append(row)
+    for m in ev.methods:
+        mine = [x for x in rows if x["method"] == m]
+        mean = {k: float(np.mean([x[k] for x in mine])) for k in mine[0]
+                if k not in ("obj_id", "method", "label", "windows")}
+        rows.append({"obj_id": "mean", "method": m, "label": METHODS[m].label,
+                     "windows": sum(x["windows"] for x in mine), **mean})
+    return rows
+
+
+def false_selections(sel_uv, uv_gt, size=BACKEND_SIZE) -> float:
+    """False projection selections per 100 channels (sec. 4.2, fig. 4-5): a channel's
+    selected peak more than 10 px (BACKEND_SIZE window px, the paper's 128 px windows)
+    from its GT corner; channels whose GT corner lies outside the window are not counted
+    (there is nothing to select), occluded ones inside it are (the paper's point)."""
+    inside = np.all((uv_gt >= 0) & (uv_gt <= size - 1), axis=-1)
+    return float(false_projection_selections(jnp.asarray(sel_uv, jnp.float32),
+                                             jnp.asarray(uv_gt, jnp.float32), 10.0, inside))
+
+
+def markdown_table(rows, ev) -> str:
+    cols = ["add_0.1d", "proj2d_5px"] + (["adds_auc"] if ev.ycbv_style else [])
+    head = {"add_0.1d": "ADD(-S) 0.1d", "proj2d_5px": "2D proj. 5 px",
+            "adds_auc": "ADD-S AUC"}
+    lines = ["| object | method | windows | " + " | ".join(head[c] for c in cols)
+             + " | FPS / 100 ch. | ms / window (batched) |", "|" + "---|" * (len(cols) + 5)]
+    for x in rows:
+        lines.append(f"| {x['obj_id']} | {x['label']} | {x['windows']} | "
+                     + " | ".join(f"{100 * x[c]:.1f}%" for c in cols)
+                     + f" | {x['fps']:.1f} | {x['ms_per_window']:.1f} |")
+    return "\n".join(lines)
+
+
+def verdict(rows) -> str:
+    """Which of DeepHMap and DeepHMap++ wins on this data, from the mean rows."""
+    mean = {x["method"]: x for x in rows if x["obj_id"] == "mean"}
+    if "deephmap" not in mean or "deephmappp" not in mean:
+        return "DeepHMap and DeepHMap++ were not both run."
+    a, b = mean["deephmap"], mean["deephmappp"]
+    out = []
+    for k, name in (("proj2d_5px", "2D projection (5 px)"), ("add_0.1d", "ADD(-S) (0.1 d)")):
+        if b[k] > a[k]:
+            who = "DeepHMap++ wins"
+        elif b[k] < a[k]:
+            who = "DeepHMap wins"
+        else:
+            who = "a tie"
+        out.append(f"{name}: {who} ({100 * a[k]:.1f}% DeepHMap vs {100 * b[k]:.1f}% "
+                   f"DeepHMap++)")
+    return "; ".join(out) + "."
+
+
+def write_results(ev, out_dir, timings=None, frames=4) -> dict:
+    """Write every file of the module docstring into out_dir; returns the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    name = bop_name(ev)
+    for m in ev.methods:
+        rows = []
+        for obj_id, r in ev.objects.items():
+            p = r.poses[m]
+            for i, (sid, im_id, _) in enumerate(r.ids):
+                if not p["ok"][i]:
+                    continue  # BOP: no row = no estimate
+                rows.append(bop.ResultRow(scene_id=sid, im_id=im_id, obj_id=obj_id,
+                                          score=float(p["score"][i]), R=p["R"][i],
+                                          t=p["t"][i], time=(r.stage1_ms + p["ms"]) / 1e3))
+        write_results_csv(out / f"{m}_{name}.csv", rows)
+    rows = table_rows(ev)
+    md = [f"# {ev.dataset} / {ev.split}: oracle windows (GT boxes), run {ev.run}", "",
+          markdown_table(rows, ev), "", verdict(rows), "",
+          f"Device: {ev.device}. Stages: "
+          + "; ".join(f"{k}: {v}" for k, v in ev.sources.items()) + "."]
+    if ev.skipped:
+        md.append(f"Objects without a stage-1 model, skipped: {ev.skipped}.")
+    _text(out / "results.md", "\n".join(md) + "\n")
+    keys = list(rows[0])
+    _text(out / "results.csv", ",".join(keys) + "\n" + "".join(
+        ",".join(str(x.get(k, "")) for k in keys) + "\n" for x in rows))
+    _curves(ev, out / "curves.png")
+    if any(r.poses.get("deephmappp", {}).get("probs") is not None
+           for r in ev.objects.values()):
+        _grouping_figure(ev, out / "grouping.png")
+    _overlays(ev, out / "overlays.png", frames)
+    if timings:
+        _text(out / "runtime.md", runtime_table(timings, ev.device))
+    summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
+               "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
+               "rows": rows, "verdict": verdict(rows), "timings_ms": timings or {}}
+    _text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def runtime_table(timings: dict, device: str) -> str:
+    lines = [f"Per-stage time for one window on {device} (median of repeated runs, "
+             "after compilation), beside the paper's table 4 (GTX 1080 Ti).", "",
+             "| stage | ms (here) | ms (paper) |", "|---|---|---|"]
+    for k, v in timings.items():
+        lines.append(f"| {k} | {v:.1f} | {PAPER_MS.get(k, '')} |")
+    return "\n".join(lines) + "\n"
+
+
+def _curves(ev, path):
+    n = len(ev.objects)
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.6), squeeze=False)
+    for ax, (obj_id, r) in zip(axes[0], ev.objects.items(), strict=True):
+        for m in ev.methods:
+            e = r.poses[m]["proj2d_px"]
+            acc = [(e < th).mean() for th in THRESHOLDS_PX]
+            ax.plot(THRESHOLDS_PX, acc, label=METHODS[m].label)
+        ax.set(title=f"object {obj_id} ({len(r.ids)} windows)", xlabel="2D projection "
+               "threshold (px)", ylabel="accuracy", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{ev.dataset}/{ev.split}, oracle windows")
+    _fig(path, fig)
+
+
+def _grouping_figure(ev, path, n=4):
+    """Per window (most occluded first): the merged heatmap with the max selection, the
+    PG output with its selection, GT corners as white rings (fig. 6)."""
+    tiles = []
+    for r in ev.objects.values():
+        p = r.poses.get("deephmappp")
+        if p is None or p.get("probs") is None or r.heatmaps is None:
+            continue
+        order = np.argsort(r.visib[:len(r.heatmaps)])[:n]
+        sel_max = r.poses.get("deephmap", r.poses.get("max-dlt", p))["sel_uv"]
+        for i in order:
+            hm = r.heatmaps[i]
+            blank = np.zeros(hm.shape[:2] + (3,), np.float32)
+            probs = cv2.resize(np.asarray(p["probs"][i], np.float32), hm.shape[:2],
+                               interpolation=cv2.INTER_NEAREST)
+            probs = probs / np.maximum(probs.max(axis=(0, 1), keepdims=True), 1e-12)
+            for maps, uv in ((hm, sel_max[i]), (probs, p["sel_uv"][i])):
+                t = viz.heatmap_overlay(blank, maps, uv)
+                for u, v in r.uv_gt[i]:
+                    cv2.circle(t, (int(round(u)), int(round(v))), 4, (255, 255, 255), 1)
+                tiles.append(t)
+    if tiles:
+        _png(path, viz.grid(np.stack(tiles), cols=2))
+
+
+def _overlays(ev, path, frames):
+    """Up to `frames` frames: GT boxes in the object's colour, DeepHMap's estimate in
+    yellow and DeepHMap++'s in white (whichever of them ran)."""
+    tiles = []
+    colours = {"deephmap": (255, 225, 25), "deephmappp": (255, 255, 255)}
+    for obj_id, r in ev.objects.items():
+        corners = ev.models[obj_id].corners
+        for i in range(min(frames, len(r.ids))):
+            sid, im_id, _ = r.ids[i]
+            sdir = bop.scene_path(ev.dataset_dir, ev.split, sid)
+            img = bop.load_image(sdir, im_id).copy()
+            viz.draw_box(img, viz.project_np(corners, r.R_gt[i], r.t_gt[i], r.K[i]),
+                         viz.colour(obj_id), 2, f"obj {obj_id}")
+            for m, c in colours.items():
+                if m in r.poses and r.poses[m]["ok"][i]:
+                    viz.draw_box(img, viz.project_np(corners, r.poses[m]["R"][i],
+                                                     r.poses[m]["t"][i], r.K[i]), c, 1)
+            tiles.append(img)
+        if len(tiles) >= frames:
+            break
+    if tiles:
+        h = min(t.shape[0] for t in tiles)
+        w = min(t.shape[1] for t in tiles)
+        _png(path, viz.grid(np.stack([t[:h, :w] for t in tiles]), cols=2))
