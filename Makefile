@@ -11,16 +11,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# Two workers (the suite is mostly XLA compiles, one core each); a file's tests share a
+# worker, so module fixtures (the demo run of tests/test_pipeline.py) are built once.
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 DEMO := runs/demo
 
 demo: setup
-	.venv/bin/hmapjax synth --preset lmo-tiny --out $(DEMO)/lmo-tiny
-	.venv/bin/hmapjax preview $(DEMO)/lmo-tiny --out $(DEMO)/preview.png
-	$(PY) experiments/data_stats.py $(DEMO)/lmo-tiny
-	$(PY) benchmarks/bench_dlt.py
+	$(PY) experiments/demo.py --out $(DEMO)
 
 bench: setup
 	$(PY) benchmarks/bench_dlt.py --scaling

@@ -18,13 +18,19 @@ form; at 12k steps the lm-tiny test windows have a 4.4 px median peak error and 
 paper: the paper-size hourglass (32 -> 128) on the full `lm` preset's object 2; the widths
 are ours (neither paper gives them); 200k samples as the paper would need a GPU.
 
-args: tiny | paper | test (a few steps, for the tests).
+demo (`make demo`, experiments/demo.py): `tiny` cut to fit the demo's 15 minutes: 2000
+steps (~5 min on 2 cores) on the lmo-tiny set the demo makes (it passes the dataset), Adam
+at 3e-3 and fg_weight 10 (errors under the Gaussians weigh 11x: the plateau on which the
+net predicts the mean heatmap is what costs `tiny` its first ~2k steps; both choices
+shorten it, see the README's measurements). Its evaluation runs once, at the end.
+
+args: tiny | demo | paper | test (a few steps, for the tests).
 """
 
 from hmapjax.train.config import choose_arg, default_config
 from hmapjax.train.heatmap_task import heatmap_defaults
 
-ARGS = ("tiny", "paper", "test")
+ARGS = ("tiny", "demo", "paper", "test")
 
 
 def get_config(arg=None):
@@ -43,6 +49,10 @@ def get_config(arg=None):
     if arg == "tiny":
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 12000, 200, 2000, 1000
         c.heatmap.eval_datasets = ("", "runs/data/lmo-tiny-30")
+    elif arg == "demo":
+        c.steps, c.log_every, c.eval_every, c.ckpt_every = 2000, 200, 2000, 1000
+        c.optimizer.learning_rate = 3e-3
+        c.heatmap.fg_weight = 10.0
     elif arg == "paper":
         c.heatmap.model = "paper"
         c.heatmap.dataset, c.heatmap.synth_preset = "runs/data/lm", "lm"

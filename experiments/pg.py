@@ -6,7 +6,10 @@
         --config.grouping.source=cache --config.grouping.cache=runs/cache/lmo-obj2
 
 The arg is any PG name (PG-<x>-<y>[ w/o SC][+D], models.grouping.NAME_GRAMMAR; default
-the paper's best, PG-2-2048+D) or `test` (PG-1-64 on 32 px maps, 6 steps, for the tests).
+the paper's best, PG-2-2048+D), `demo` (`make demo`'s: PG-2-512+D, the best case's shape
+(d) at a quarter of its width, 800 steps on a stage-1 heatmap cache, ~2 min on 2 cores;
+the paper's 2048 units take ~4x longer per step) or `test` (PG-1-64 on 32 px maps, 6
+steps, for the tests).
 sweep() lists the fig. 4/5 configurations (models.grouping.PAPER_CONFIGS), one run each.
 
 Defaults (CPU): simulated merged heatmaps (data.heatmap_sim: per channel the true peak,
@@ -42,7 +45,7 @@ DEFAULT = "PG-2-2048+D"
 
 def get_config(arg=None):
     arg = arg or DEFAULT
-    if arg != "test":
+    if arg not in ("test", "demo"):
         try:
             parse_pg_name(arg)
         except ValueError as e:
@@ -50,7 +53,7 @@ def get_config(arg=None):
     c = default_config()
     c.task = "grouping"
     c.grouping = grouping_defaults()
-    c.grouping.name = arg
+    c.grouping.name = "PG-2-512+D" if arg == "demo" else arg
     c.grouping.grid_size = 16
     c.batch_size = 32
     c.optimizer.learning_rate = 1e-3
@@ -63,6 +66,9 @@ def get_config(arg=None):
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 6, 2, 0, 6
         c.batch_size = 8
         c.progress = False
+    elif arg == "demo":
+        c.steps, c.log_every, c.eval_every, c.ckpt_every = 800, 50, 0, 800
+        c.grouping.source = "cache"  # the demo passes grouping.cache
     else:
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 3000, 100, 500, 500
     return c

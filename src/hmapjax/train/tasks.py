@@ -23,6 +23,10 @@ with these methods (see `Task`); `evaluate` and `prepare` are optional:
     prepare(config, workdir) -> None                                           [optional]
         Host-side setup before the model is built (cache data under workdir, load it into
         device arrays that `batch` closes over).
+    sweep_keys: tuple of flat config keys                                     [optional]
+        Keys besides learning rate, weight decay and seed that train/sweep.py may vary
+        inside one vmapped program: init_model must store their values as arrays in the
+        model, and batch / loss must read them from there, never from the config.
 
 Register a new task by adding its factory to TASKS (the lead's stage tasks: heatmap,
 grouping, corrnet). The toy task below is what the loop's tests and experiments/toy.py use.
