@@ -171,3 +171,10 @@ def test_grouping_task_reads_a_cache(tmp_path):
     c.grouping.heatmap_size = 16
     with pytest.raises(ConfigError, match="heatmap_size=8"):
         GroupingTask(c).prepare(c, tmp_path)
+    # a second cache to score on: every window of the first trains, the second is held out
+    hc.write_cache(tmp_path / "e", [_chunk(rng, 3)], META)
+    c.grouping.update(heatmap_size=8, eval_cache=str(tmp_path / "e"))
+    task = GroupingTask(c)
+    task.prepare(c, tmp_path)
+    assert task.train_set["uv"].shape == (10, 8, 2) and task.holdout["uv"].shape == (3, 8, 2)
+    np.testing.assert_array_equal(task.holdout["uv"], hc.read_cache(tmp_path / "e")["uv"])

@@ -46,7 +46,9 @@ def grouping_defaults() -> ml_collections.ConfigDict:
     defaults); sigma: the targets' std (px); source "sim" | "cache"; sim: SimConfig's
     knobs; window_scale: the simulated windows' side over the corners' bbox; cache: the
     cache folder (source "cache"); holdout: the cache's held-out fraction (its last
-    windows); eval_size: held-out windows scored (the cache: at most its holdout);
+    windows); eval_cache: a second cache scored instead of the holdout (e.g. the test
+    split's oracle windows; then every window of `cache` trains); eval_size: held-out
+    windows scored (a cache: at most its holdout / eval_cache);
     threshold: peak threshold of both selectors; k: local maxima per channel the PG
     snaps to; fps_radius: the FPS criterion (px, sec. 4.2)."""
     sim = SimConfig()
@@ -54,7 +56,7 @@ def grouping_defaults() -> ml_collections.ConfigDict:
         name="PG-2-2048+D", heatmap_size=128, grid_size=32, softmax="channel",
         learn_stn=False, dropout_rate=0.5, sigma=SIGMA, source="sim",
         sim={f: getattr(sim, f) for f in sim.__dataclass_fields__},
-        window_scale=WINDOW_SCALE, cache="", holdout=0.1, eval_size=256, threshold=0.1,
+        window_scale=WINDOW_SCALE, cache="", eval_cache="", holdout=0.1, eval_size=256, threshold=0.1,
         k=8, fps_radius=10.0,
     ))
 
@@ -96,21 +98,25 @@ class GroupingTask:
             return
         if not gc.cache:
             raise ConfigError("config.grouping.source='cache' needs config.grouping.cache")
-        c = read_cache(gc.cache)
-        S = c["heatmaps"].shape[1]
-        if S != self.net.heatmap_size:
-            raise ConfigError(f"{gc.cache}: heatmaps are {S} px, config.grouping.heatmap_size "
-                              f"is {self.net.heatmap_size} (set --config.grouping."
-                              f"heatmap_size={S})")
-        n = c["heatmaps"].shape[0]
-        n_hold = max(1, int(round(gc.holdout * n)))
+        arrays = self._read(gc.cache)
+        n = arrays["uv"].shape[0]
+        n_hold = 0 if gc.eval_cache else max(1, int(round(gc.holdout * n)))
         if n - n_hold < 1:
             raise ConfigError(f"{gc.cache}: {n} windows leave none to train on after a "
                               f"holdout of {n_hold}")
-        arrays = {k: c[k] for k in ("heatmaps", "uv", "inside")}
         # uint8 on device (4x smaller); batch() dequantises the windows it draws
         self.train_set = {k: jnp.asarray(v[:n - n_hold]) for k, v in arrays.items()}
-        self.holdout = {k: v[n - n_hold:] for k, v in arrays.items()}
+        self.holdout = (self._read(gc.eval_cache) if gc.eval_cache
+                        else {k: v[n - n_hold:] for k, v in arrays.items()})
+
+    def _read(self, path):
+        c = read_cache(path)
+        S = c["heatmaps"].shape[1]
+        if S != self.net.heatmap_size:
+            raise ConfigError(f"{path}: heatmaps are {S} px, config.grouping.heatmap_size "
+                              f"is {self.net.heatmap_size} (set --config.grouping."
+                              f"heatmap_size={S})")
+        return {k: c[k] for k in ("heatmaps", "uv", "inside")}
 
     def init_model(self, config, rngs: nnx.Rngs):
         return grouping.Grouping(self.net, rngs=rngs)
