@@ -54,6 +54,7 @@ def bench():
     sys.path.remove(str(ROOT / "benchmarks"))
 
 
+@pytest.mark.slow  # ~50 s: a benchmark run (make bench runs the full one)
 def test_benchmark_runs_and_prints_goals(bench, capsys):
     bench.main(["--batch", "16", "--points-per-corner", "8", "--rounds", "1"])
     out = capsys.readouterr().out

@@ -95,6 +95,7 @@ def test_frame_crop_matches_cv2_cut_of_the_frame(lmo_tiny):
     np.testing.assert_allclose(A[:2, :2] @ A[:2, :2].T / s**2, np.eye(2), atol=1e-5)
 
 
+@pytest.mark.slow  # ~80 s: the vmapped renderer compile; rendered_crop is checked fast above
 def test_stage1_batch_mix_and_determinism(lmo_tiny, obj):
     model, mesh = obj
     frames = load_object_frames(lmo_tiny, OBJ, split="test", max_frames=3)

@@ -341,6 +341,7 @@ def test_select_peaks_snaps_to_the_chosen_local_max():
 
 # -- the task in the loop ------------------------------------------------------------------
 
+@pytest.mark.slow  # ~10 s; the fast suite trains the grouping task in tests/test_pipeline.py
 def test_grouping_task_trains_in_the_loop(tmp_path):
     from hmapjax.train import load_config, train
 

@@ -46,7 +46,8 @@ def test_heatmap_batches_match_their_pool(lmo_tiny, tmp_path):
     c = heatmap.get_config("test")
     c.heatmap.dataset, c.heatmap.synth_preset, c.heatmap.obj_id = str(lmo_tiny), "", 3
     c.heatmap.augment = "none"
-    task = HeatmapTask(c)
+    c.heatmap.synthetic_fraction = 0.0  # cut crops only: rendered ones are test_crops' (and
+    task = HeatmapTask(c)               # their renderer's compile costs ~40 s)
     task.prepare(c, tmp_path)
     b = jax.jit(lambda k: task.batch(c, k, jnp.int32(0)))(jax.random.PRNGKey(0))
     n, P = c.batch_size, task.net.patch_size

@@ -156,6 +156,7 @@ def test_bad_arguments_get_clear_errors(tmp_path, capsys, lm_tiny):
     assert (other / "keep.txt").read_text() == "user data"
 
 
+@pytest.mark.slow  # ~30 s; import_mesh itself is tested fast in test_objects.py
 def test_synth_with_user_meshes_imported_by_the_cli(tmp_path, capsys):
     import trimesh
 

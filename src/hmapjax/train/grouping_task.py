@@ -56,8 +56,8 @@ def grouping_defaults() -> ml_collections.ConfigDict:
         name="PG-2-2048+D", heatmap_size=128, grid_size=32, softmax="channel",
         learn_stn=False, dropout_rate=0.5, sigma=SIGMA, source="sim",
         sim={f: getattr(sim, f) for f in sim.__dataclass_fields__},
-        window_scale=WINDOW_SCALE, cache="", eval_cache="", holdout=0.1, eval_size=256, threshold=0.1,
-        k=8, fps_radius=10.0,
+        window_scale=WINDOW_SCALE, cache="", eval_cache="", holdout=0.1, eval_size=256,
+        threshold=0.1, k=8, fps_radius=10.0,
     ))
 
 
