@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -41,10 +42,10 @@ def _finished(workdir: Path, steps: int) -> bool:
     return (workdir / "checkpoints" / str(steps)).is_dir()
 
 
-CORRNET_DEMO = ["--config.steps=1000", "--config.corrnet.warmup_steps=500",
-                "--config.eval_every=1000", "--config.ckpt_every=500"]
-"""The small CorrNets at a third of their 3000 steps (~1.5 min each on 2 cores): the whole
-demo must fit 15 minutes, and at 3000 steps they do not beat RANSAC either (README)."""
+CORRNET_DEMO = ["--config.steps=800", "--config.corrnet.warmup_steps=400",
+                "--config.eval_every=800", "--config.ckpt_every=400"]
+"""The small CorrNets at 800 of their 3000 steps (~75 s each on 2 cores): the whole demo
+must fit 15 minutes, and at 3000 steps they do not beat RANSAC either (README)."""
 QUICK = ["--config.ckpt_every=6", "--config.eval_every=6"]
 """--quick: each stage's `test` config (6 steps) with one checkpoint and one evaluation."""
 
@@ -76,11 +77,6 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print) -> 
         data = out / "lmo-tiny"
         log(f"[1/5] synthetic lmo-tiny ({frames} frames per scene) -> {data}")
         synthesize(data, "lmo-tiny", seed=0, frames=frames)
-        if not quick:
-            from hmapjax.pipeline.preview import preview
-
-            log(f"  preview (GT boxes, windows, target heatmaps, crops): "
-                f"{preview(data, out / 'preview.png')}")
     else:
         data = Path(dataset)
         log(f"[1/5] dataset {data}")
@@ -120,7 +116,9 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print) -> 
            out / "corrnet_nocc", log, quick)
 
     log("[5/5] evaluation on the test split (oracle windows)")
-    ev = harness.evaluate(out, data, "test")
+    with warnings.catch_warnings():  # the other objects: the demo trains object 2 only
+        warnings.filterwarnings("ignore", "objects .* have no stage-1 model")
+        ev = harness.evaluate(out, data, "test")
     dest = out / "eval" / report.bop_name(ev)
     summary = report.write_results(ev, dest, ev.timings_ms)
     log("")

@@ -13,16 +13,20 @@ RANSAC accuracies. Measured (2-core CPU, shared with other jobs): 12k steps in 3
 (~30 min alone); the loss sits on the mean-heatmap plateau for ~2k steps, then the peaks
 form; at 12k steps the lm-tiny test windows have a 4.4 px median peak error and 23% (max
 + PnP) / 33% (RANSAC) 2-D projection accuracy, the occluded lmo-tiny windows 9.5 px and
-0% (README, "First training runs"). Still improving: resume with --config.steps=24000.
+0% (README, "First training runs"). Still improving then; the cosine schedule's length is
+part of the run's config, so a longer run is a new workdir (or a copy whose config.json
+says the new `steps`: the rest of the curve is then stretched).
 
 paper: the paper-size hourglass (32 -> 128) on the full `lm` preset's object 2; the widths
 are ours (neither paper gives them); 200k samples as the paper would need a GPU.
 
-demo (`make demo`, experiments/demo.py): `tiny` cut to fit the demo's 15 minutes: 2000
-steps (~5 min on 2 cores) on the lmo-tiny set the demo makes (it passes the dataset), Adam
-at 3e-3 and fg_weight 10 (errors under the Gaussians weigh 11x: the plateau on which the
-net predicts the mean heatmap is what costs `tiny` its first ~2k steps; both choices
-shorten it, see the README's measurements). Its evaluation runs once, at the end.
+demo (`make demo`, experiments/demo.py): `tiny` cut to fit the demo's 15 minutes: 1700
+steps (~6 min on 2 cores) on the lmo-tiny set the demo makes (it passes the dataset), Adam
+at 3e-3 and fg_weight 10 (errors under the Gaussians weigh 11x), both meant to shorten
+the plateau on which the net predicts the mean heatmap (`tiny`'s first ~2k steps). They
+did not, in this budget: measured on 2 cores, 27.6 px median peak error on the lmo-tiny
+test windows at 2000 steps (random is ~30), 21.4 px at 2400; the demo's stage 1 is
+on that plateau and its pose accuracies are 0% (README, "Results"). Evaluated once.
 
 args: tiny | demo | paper | test (a few steps, for the tests).
 """
@@ -50,7 +54,7 @@ def get_config(arg=None):
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 12000, 200, 2000, 1000
         c.heatmap.eval_datasets = ("", "runs/data/lmo-tiny-30")
     elif arg == "demo":
-        c.steps, c.log_every, c.eval_every, c.ckpt_every = 2000, 200, 2000, 1000
+        c.steps, c.log_every, c.eval_every, c.ckpt_every = 1700, 100, 1700, 850
         c.optimizer.learning_rate = 3e-3
         c.heatmap.fg_weight = 10.0
     elif arg == "paper":

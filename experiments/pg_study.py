@@ -80,24 +80,19 @@ def _last_eval(workdir):
 
 
 def write(rows, out: Path, dataset: str):
-    from hmapjax.data.bop_write import atomic_write
+    from hmapjax.pipeline.report import plt, write_figure, write_text
 
     table = ["| selector | false projection selections / 100 channels |", "|---|---|",
              f"| max (DeepHMap, eq. 1) | {rows[0]['fps_max']:.1f} |"]
     table += [f"| {r['name']} | {r['fps']:.1f} |" for r in rows]
     note = (f"\n{dataset} test split, oracle windows, {rows[0]['channels']} channels with the "
             "GT corner inside the window (synthetic data, not LineMOD).\n")
-    atomic_write(out / "fps.md", ("\n".join(table) + note).encode())
+    write_text(out / "fps.md", "\n".join(table) + note)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=["name", "fps", "fps_max", "channels", "s"])
     w.writeheader()
     w.writerows(rows)
-    atomic_write(out / "fps.csv", buf.getvalue().encode())
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    write_text(out / "fps.csv", buf.getvalue())
     fig, ax = plt.subplots(figsize=(1.2 + 0.8 * len(rows), 3.2))
     labels = ["max"] + [r["name"].replace(" w/o SC", "\nw/o SC") for r in rows]
     vals = [rows[0]["fps_max"]] + [r["fps"] for r in rows]
@@ -105,11 +100,7 @@ def write(rows, out: Path, dataset: str):
     ax.set_xticks(range(len(vals)), labels, rotation=45, ha="right", fontsize=7)
     ax.set_ylabel("false selections / 100 ch.")
     ax.set_title(f"{dataset} test (synthetic): max vs PG", fontsize=9)
-    fig.tight_layout()
-    png = io.BytesIO()
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-    atomic_write(out / "fps.png", png.getvalue())
+    write_figure(out / "fps.png", fig)
 
 
 def main(argv=None):

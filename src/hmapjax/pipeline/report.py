@@ -41,7 +41,8 @@ PAPER_MS = {"heatmaps (64 patches)": "80 (20 in parallel)", "grouping (PG)": "3"
 """Table 4 of the paper (GTX 1080 Ti), beside our numbers."""
 
 
-def _text(path: Path, text: str) -> Path:
+def write_text(path: Path, text: str) -> Path:
+    """text to path through a temporary file (also the experiments' tables)."""
     return atomic_write(path, lambda f: f.write(text.encode()))
 
 
@@ -52,7 +53,8 @@ def _png(path: Path, rgb) -> Path:
     return atomic_write(path, lambda f: f.write(buf.tobytes()))
 
 
-def _fig(path: Path, fig) -> Path:
+def write_figure(path: Path, fig) -> Path:
+    """A matplotlib figure as PNG to path through a temporary file, then closed."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -157,9 +159,9 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
           + "; ".join(f"{k}: {v}" for k, v in ev.sources.items()) + "."]
     if ev.skipped:
         md.append(f"Objects without a stage-1 model, skipped: {ev.skipped}.")
-    _text(out / "results.md", "\n".join(md) + "\n")
+    write_text(out / "results.md", "\n".join(md) + "\n")
     keys = list(rows[0])
-    _text(out / "results.csv", ",".join(keys) + "\n" + "".join(
+    write_text(out / "results.csv", ",".join(keys) + "\n" + "".join(
         ",".join(str(x.get(k, "")) for k in keys) + "\n" for x in rows))
     _curves(ev, out / "curves.png")
     if any(r.poses.get("deephmappp", {}).get("probs") is not None
@@ -167,11 +169,11 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
         _grouping_figure(ev, out / "grouping.png")
     _overlays(ev, out / "overlays.png", frames)
     if timings:
-        _text(out / "runtime.md", runtime_table(timings, ev.device))
+        write_text(out / "runtime.md", runtime_table(timings, ev.device))
     summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
                "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
                "rows": rows, "verdict": verdict(rows), "timings_ms": timings or {}}
-    _text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -197,7 +199,7 @@ def _curves(ev, path):
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{ev.dataset}/{ev.split}, oracle windows")
-    _fig(path, fig)
+    write_figure(path, fig)
 
 
 def _grouping_figure(ev, path, n=4):

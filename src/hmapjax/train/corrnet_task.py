@@ -26,7 +26,7 @@ from hmapjax.models import corrnet
 from hmapjax.pipeline.baselines import dlt_all, ransac_pnp
 
 # The leaves of a correspondence set the loss and the evaluation use (all batch-major).
-_KEYS = ("uv", "xyz", "valid", "inlier", "uv_true", "xyz_centre", "xyz_scale", "K", "R", "t")
+SET_KEYS = ("uv", "xyz", "valid", "inlier", "uv_true", "xyz_centre", "xyz_scale", "K", "R", "t")
 
 
 def corrnet_defaults() -> ml_collections.ConfigDict:
@@ -55,7 +55,7 @@ class CorrNetTask:
             key, n, c.mins, c.sizes, correlation=correlation, noise_px=c.noise_px,
             peak_noise_px=c.peak_noise_px, wrong_peak_fraction=c.wrong_peak_fraction,
             random_fraction=c.random_fraction)
-        return {k: d[k] for k in _KEYS}
+        return {k: d[k] for k in SET_KEYS}
 
     def init_model(self, config, rngs: nnx.Rngs):
         return corrnet.CorrNet(self.net, rngs=rngs)
@@ -78,18 +78,18 @@ class CorrNetTask:
         b = jax.device_get(self._sets(jax.random.PRNGKey(10**6 + 7), self.cc.eval_size,
                                       self.cc.correlation))
         graphdef, state = nnx.split(model)
-        w, (R, t, ok), dlt = jax.device_get(_eval_poses(graphdef, state, b, self.net))
-        out = _scores("corrnet", R, t, ok, b, self.cc)
+        w, (R, t, ok), dlt = jax.device_get(eval_poses(graphdef, state, b, self.net))
+        out = corner_scores("corrnet", R, t, ok, b, self.cc)
         R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
-        out.update(_scores("ransac", R, t, ok, b, self.cc))
-        out.update(_scores("dlt_all", *dlt, b, self.cc))
+        out.update(corner_scores("ransac", R, t, ok, b, self.cc))
+        out.update(corner_scores("dlt_all", *dlt, b, self.cc))
         pred = np.asarray(w > 0) & b["valid"]
         out["precision"] = float((pred & b["inlier"]).sum() / max(pred.sum(), 1))
         return out
 
 
 @partial(jax.jit, static_argnums=(0, 3))
-def _eval_poses(graphdef, state, b, net):
+def eval_poses(graphdef, state, b, net):
     """CorrNet's weights and pose, and the unweighted DLT + refinement, as one program (run
     eagerly, the unrolled solvers dispatch hundreds of small compiled ops). eigh solver:
     no gradients here, and it compiles ~15x faster than the default (BackendConfig)."""
@@ -103,7 +103,7 @@ def _eval_poses(graphdef, state, b, net):
     return w, pose, dlt
 
 
-def _scores(name, R, t, ok, b, cc):
+def corner_scores(name, R, t, ok, b, cc):
     """2-D projection (5 px, window pixels of the set's K) and ADD (0.1 d) of the 8 box
     corners, as accuracies over the held-out set (failed solves count as wrong)."""
     from hmapjax.geometry import box_corners

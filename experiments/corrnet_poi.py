@@ -1,0 +1,118 @@
+"""Fig. 7: pose accuracy against the projection-of-interest radius R for several N_ch.
+
+    python experiments/corrnet_poi.py --corrnet runs/demo/corrnet [--out runs/corrnet-poi]
+        [--pools 128]
+
+One trained CorrNet (a `corrnet` train workdir) scores held-out synthetic pools drawn as
+its training sets are (data.correspondences with the run's box, noise and outliers) but
+with R in {2, 4, ..., 14} px and N_ch in {20, 40, 60, 80} hypotheses per channel; the
+2-D projection accuracy (5 px) of CorrNet's weighted PnP and of OpenCV RANSAC on the
+same pools. CorrNet is permutation-invariant, so any pool size runs through the same
+weights. Writes OUT/poi.md, poi.csv and poi.png (one line per N_ch and scorer).
+Synthetic correspondence sets: not LineMOD numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from pathlib import Path
+
+RADII = (2, 4, 6, 8, 10, 12, 14)
+N_CH = (20, 40, 60, 80)
+KEY = 10**6 + 11  # held out: no training step or evaluation uses it
+
+
+def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, log=print):
+    import jax
+    from flax import nnx
+
+    from hmapjax.data.correspondences import corrnet_correspondences
+    from hmapjax.pipeline.baselines import ransac_pnp
+    from hmapjax.train.corrnet_task import SET_KEYS, CorrNetTask, corner_scores, eval_poses
+    from hmapjax.train.loop import restore_model
+
+    model, step = restore_model(corrnet_dir)
+    config = _read_config(corrnet_dir)
+    task = CorrNetTask(config)
+    c = config.corrnet
+    graphdef, state = nnx.split(model)
+    rows = []
+    for n in n_ch:
+        for r in radii:
+            d = corrnet_correspondences(
+                jax.random.PRNGKey(KEY), pools, c.mins, c.sizes, correlation=c.correlation,
+                radius=float(r), n_per_channel=n, noise_px=c.noise_px,
+                peak_noise_px=c.peak_noise_px, wrong_peak_fraction=c.wrong_peak_fraction,
+                random_fraction=c.random_fraction)
+            b = jax.device_get({k: d[k] for k in SET_KEYS})
+            _, (R, t, ok), _ = jax.device_get(eval_poses(graphdef, state, b, task.net))
+            cn = corner_scores("corrnet", R, t, ok, b, c)["corrnet_proj2d_5px"]
+            R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
+            rs = corner_scores("ransac", R, t, ok, b, c)["ransac_proj2d_5px"]
+            rows.append({"n_ch": n, "radius": r, "corrnet": cn, "ransac": rs})
+            log(f"  N_ch {n:2d} R {r:2d}: CorrNet {100 * cn:5.1f}%  RANSAC {100 * rs:5.1f}%")
+    write(rows, Path(out), f"{corrnet_dir} @ step {step}")
+    return rows
+
+
+def _read_config(workdir):
+    import json
+
+    import ml_collections
+
+    from hmapjax.train.loop import resolve_config
+
+    raw = json.loads((Path(workdir) / "config.json").read_text())
+    return resolve_config(ml_collections.ConfigDict(raw))
+
+
+def write(rows, out: Path, source: str):
+    from hmapjax.pipeline.report import plt, write_figure, write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    radii = sorted({r["radius"] for r in rows})
+    lines = ["| N_ch | scorer | " + " | ".join(f"R={r}" for r in radii) + " |",
+             "|" + "---|" * (len(radii) + 2)]
+    for n in sorted({r["n_ch"] for r in rows}):
+        for s in ("corrnet", "ransac"):
+            vals = {r["radius"]: r[s] for r in rows if r["n_ch"] == n}
+            lines.append(f"| {n} | {s} | " + " | ".join(f"{100 * vals[r]:.1f}%" for r in radii)
+                         + " |")
+    note = (f"\n2-D projection accuracy (5 px) on held-out synthetic pools; CorrNet {source}.\n")
+    write_text(out / "poi.md", "\n".join(lines) + note)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["n_ch", "radius", "corrnet", "ransac"])
+    w.writeheader()
+    w.writerows(rows)
+    write_text(out / "poi.csv", buf.getvalue())
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for i, n in enumerate(sorted({r["n_ch"] for r in rows})):
+        mine = sorted((r for r in rows if r["n_ch"] == n), key=lambda r: r["radius"])
+        x = [r["radius"] for r in mine]
+        ax.plot(x, [100 * r["corrnet"] for r in mine], "-o", color=f"C{i}", ms=3,
+                label=f"CorrNet N_ch={n}")
+        ax.plot(x, [100 * r["ransac"] for r in mine], "--", color=f"C{i}", lw=1,
+                label=f"RANSAC N_ch={n}")
+    ax.set_xlabel("POI radius R (px)")
+    ax.set_ylabel("2-D projection 5 px (%)")
+    ax.set_title("accuracy vs R (synthetic pools)", fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    write_figure(out / "poi.png", fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--corrnet", required=True, help="a corrnet train workdir")
+    ap.add_argument("--out", default="runs/corrnet-poi")
+    ap.add_argument("--pools", type=int, default=128, help="held-out pools per (R, N_ch)")
+    args = ap.parse_args(argv)
+    run(args.corrnet, args.out, args.pools)
+    print((Path(args.out) / "poi.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
