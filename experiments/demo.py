@@ -62,9 +62,12 @@ def _train(spec, overrides, workdir: Path, log, quick=False):
     log(f"  {workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
 
 
-def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print) -> dict:
+def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
+        stage1_steps=None) -> dict:
     """Every step of the module docstring; returns the evaluation summary. dataset: an
-    existing lmo-tiny-like BOP folder to use instead of generating OUT/lmo-tiny."""
+    existing lmo-tiny-like BOP folder to use instead of generating OUT/lmo-tiny.
+    stage1_steps: stage 1's steps instead of heatmap.py:demo's (a new OUT then: a finished
+    run's schedule length is part of its config)."""
     from hmapjax.data.bop import load_models_info
     from hmapjax.data.heatmap_cache import read_manifest
     from hmapjax.data.scenes import synthesize
@@ -91,7 +94,10 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print) -> 
             f"--config.heatmap.synth_frames={frames}", f"--config.heatmap.obj_id={OBJ_ID}",
             "--config.heatmap.eval_datasets=('',)"]
            # quick: crops cut from the frames only (rendering them compiles the renderer)
-           + (["--config.heatmap.synthetic_fraction=0.0"] if quick else []), s1, log, quick)
+           + (["--config.heatmap.synthetic_fraction=0.0"] if quick else [])
+           + ([f"--config.steps={stage1_steps}", f"--config.eval_every={stage1_steps}",
+               f"--config.ckpt_every={max(1, stage1_steps // 4)}"] if stage1_steps else []),
+           s1, log, quick)
 
     log("[3/5] stage 2 (projection grouping) on stage 1's merged heatmaps")
     cache = out / "grouping_cache"
@@ -136,8 +142,11 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--frames", type=int, default=30, help="frames per scene of lmo-tiny")
     ap.add_argument("--quick", action="store_true", help="the test configs (seconds)")
+    ap.add_argument("--stage1-steps", type=int, default=None,
+                    help="stage-1 steps (default heatmap.py:demo's 1700, which stay on the "
+                         "mean-heatmap plateau; ~4000 leave it: ~25 min in all)")
     args = ap.parse_args(argv)
-    run(args.out, args.frames, args.quick)
+    run(args.out, args.frames, args.quick, stage1_steps=args.stage1_steps)
     return 0
 
 
