@@ -123,7 +123,7 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
 
     log("[5/5] evaluation on the test split (oracle windows)")
     with warnings.catch_warnings():  # the other objects: the demo trains object 2 only
-        warnings.filterwarnings("ignore", "objects .* have no stage-1 model")
+        warnings.filterwarnings("ignore", ".*have no stage-1 model")
         ev = harness.evaluate(out, data, "test")
     dest = out / "eval" / report.bop_name(ev)
     summary = report.write_results(ev, dest, ev.timings_ms)

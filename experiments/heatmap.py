@@ -13,7 +13,7 @@ RANSAC accuracies. Measured (2-core CPU, shared with other jobs): 12k steps in 3
 (~30 min alone); the loss sits on the mean-heatmap plateau for ~2k steps, then the peaks
 form; at 12k steps the lm-tiny test windows have a 4.4 px median peak error and 23% (max
 + PnP) / 33% (RANSAC) 2-D projection accuracy, the occluded lmo-tiny windows 9.5 px and
-0% (README, "First training runs"). Still improving then; the cosine schedule's length is
+0% (README, "Results"). Still improving then; the cosine schedule's length is
 part of the run's config, so a longer run is a new workdir (or a copy whose config.json
 says the new `steps`: the rest of the curve is then stretched).
 
@@ -21,12 +21,13 @@ paper: the paper-size hourglass (32 -> 128) on the full `lm` preset's object 2; 
 are ours (neither paper gives them); 200k samples as the paper would need a GPU.
 
 demo (`make demo`, experiments/demo.py): `tiny` cut to fit the demo's 15 minutes: 1700
-steps (~6 min on 2 cores) on the lmo-tiny set the demo makes (it passes the dataset), Adam
-at 3e-3 and fg_weight 10 (errors under the Gaussians weigh 11x), both meant to shorten
-the plateau on which the net predicts the mean heatmap (`tiny`'s first ~2k steps). They
-did not, in this budget: measured on 2 cores, 27.6 px median peak error on the lmo-tiny
-test windows at 2000 steps (random is ~30), 21.4 px at 2400; the demo's stage 1 is
-on that plateau and its pose accuracies are 0% (README, "Results"). Evaluated once.
+steps (~7 min on 2 cores with its crop pool) on the lmo-tiny set the demo makes (it
+passes the dataset), Adam at 3e-3 and fg_weight 10 (errors under the Gaussians weigh
+11x), both meant to shorten the plateau on which the net predicts the mean heatmap
+(`tiny`'s first ~2k steps). They did not, in this budget: measured on 2 cores, 28.0 px
+median peak error on the lmo-tiny test windows at 1700 steps, 27.6 px at 2000 (chance is
+~30); continued, the same run leaves the plateau between 2000 and 3000 steps (10.6 px at
+3000, 8.2 px and 24% max + PnP at 5000; README, "Results"). Evaluated once.
 
 args: tiny | demo | paper | test (a few steps, for the tests).
 """
