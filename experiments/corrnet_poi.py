@@ -34,8 +34,8 @@ def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, log=print):
     from hmapjax.train.corrnet_task import SET_KEYS, CorrNetTask, corner_scores, eval_poses
     from hmapjax.train.loop import restore_model
 
-    model, step = restore_model(corrnet_dir)
     config = _read_config(corrnet_dir)
+    model, step = restore_model(corrnet_dir, config=config)  # config.json read once
     task = CorrNetTask(config)
     c = config.corrnet
     graphdef, state = nnx.split(model)

@@ -157,14 +157,13 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                            np.asarray(hm[:keep_heatmaps]), A_np, s1_ms)
         corners = info[obj_id].corners
         model = models[obj_id]
-        chunk = CHUNK
         pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
         for m in tqdm(methods, desc=f"obj {obj_id} methods", leave=False,
                       disable=not progress):
-            run_method(est, m, key, hm[:chunk], A[:chunk], win.K[:chunk], corners,
-                       chunk)  # compile and warm up: the times below are steady-state
+            run_method(est, m, key, hm[:CHUNK], A[:CHUNK], win.K[:CHUNK], corners,
+                       CHUNK)  # compile and warm up: the times below are steady-state
             t1 = time.perf_counter()
-            parts = run_method(est, m, key, hm, A, win.K, corners, chunk)
+            parts = run_method(est, m, key, hm, A, win.K, corners, CHUNK)
             ms = 1e3 * (time.perf_counter() - t1) / W
             R = np.concatenate([p["R"] for p in parts])
             t = np.concatenate([p["t"] for p in parts])
