@@ -47,5 +47,7 @@ def get_config(arg=None):
 
 
 def sweep():
-    """Loss weights to compare (one run each)."""
-    return [{"corrnet.beta": b} for b in (0.0, 0.15, 0.5)]
+    """Loss weights to compare (one run each), and the paper's CNe inputs (no peak
+    offsets) and its pool-wide top-weight ranking as ablations."""
+    return ([{"corrnet.beta": b} for b in (0.0, 0.15, 0.5)]
+            + [{"corrnet.channel_offsets": False}, {"corrnet.top_per_channel": False}])

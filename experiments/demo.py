@@ -45,7 +45,8 @@ def _finished(workdir: Path, steps: int) -> bool:
 CORRNET_DEMO = ["--config.steps=800", "--config.corrnet.warmup_steps=400",
                 "--config.eval_every=800", "--config.ckpt_every=400"]
 """The small CorrNets at 800 of their 3000 steps (~75 s each on 2 cores): the whole demo
-must fit 15 minutes, and at 3000 steps they do not beat RANSAC either (README)."""
+must fit 15 minutes. With peak offsets their inlier AUC is ~0.87 by step 500, and the pose
+is then capped by wrong-peak clusters, not by steps (README, "Stage 3")."""
 QUICK = ["--config.ckpt_every=6", "--config.eval_every=6"]
 """--quick: each stage's `test` config (6 steps) with one checkpoint and one evaluation."""
 

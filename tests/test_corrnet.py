@@ -299,11 +299,64 @@ def test_corrnet_pose_clean_and_with_outliers():
     np.testing.assert_array_equal(np.asarray(ok), corners_left >= 6)
     err = _err(R, t, noisy)[np.asarray(ok)]
     assert np.median(err) < 1.5 and err.max() < 5.0, err
-    # The selection keeps the top quarter of the valid points (here: every inlier).
+    # Ranked over the pool, the selection keeps the top quarter of the valid points (here:
+    # every inlier); ranked per channel (corrnet_pose's default), a quarter of each channel.
     sel = cn.top_weight_mask(jnp.asarray(w), jnp.asarray(noisy["valid"]), 0.25)
     n_valid = noisy["valid"].sum(-1)
     np.testing.assert_array_equal(np.asarray(sel).sum(-1),
                                   np.minimum(np.ceil(0.25 * n_valid), w.sum(-1)))
+    # Distinct weights (no ties) for the per-channel count.
+    wg = w * np.random.default_rng(0).uniform(0.5, 1.0, w.shape).astype(np.float32)
+    sel = cn.top_weight_mask(jnp.asarray(wg), jnp.asarray(noisy["valid"]), 0.25, channels=8)
+    per = lambda a: a.reshape(B, 8, NCH).sum(-1)  # noqa: E731
+    k = np.maximum(np.ceil(0.25 * per(noisy["valid"])), 1)
+    np.testing.assert_array_equal(per(np.asarray(sel)), np.minimum(k, per(w)))
+    top = np.sort(np.where(noisy["valid"], wg, -1).reshape(B, 8, NCH), -1)[..., ::-1]
+    kept = np.where(np.asarray(sel), wg, np.inf).reshape(B, 8, NCH).min(-1)
+    has = per(np.asarray(sel)) > 0
+    np.testing.assert_array_equal(kept[has], np.take_along_axis(
+        top, (np.minimum(k, per(w)) - 1).astype(int)[..., None], -1)[..., 0][has])
+
+
+def test_per_channel_selection_keeps_every_corner():
+    """Weights that favour two clusters: ranked over the pool the top quarter covers fewer
+    than 6 corners and the pose is flagged invalid; ranked per channel it is solved."""
+    d = _draw(24, random_fraction=0.0, wrong_peak_fraction=0.0)
+    w = np.where(d["inlier"], 0.5, 0.05).astype(np.float32)
+    w.reshape(B, 8, NCH)[:, :2] += 1.0  # channels 0 and 1 outrank all the others
+    args = (jnp.asarray(w), d["uv"], d["xyz"], d["valid"], d["K"], 0.25)
+    _, _, ok_pool = jax.jit(cn.corrnet_pose, static_argnames="per_channel")(
+        *args, per_channel=False)
+    R, t, ok = _pose(*args)
+    assert not np.asarray(ok_pool).any() and np.asarray(ok).all()
+    assert np.median(_err(R, t, d)) < 1.5
+
+
+def test_peak_offsets_reference_and_frame_invariance(small_batch):
+    """channel_offsets: each point's normalised uv minus its channel's slot 0 (numpy
+    reference), 0 where the point or its peak is masked; with Hartley normalisation the
+    features do not change when the pool is moved to another pixel frame by a similarity
+    (a window's uv -> the image's, pipeline.backend)."""
+    cfg = cn.corrnet_config("small", channel_offsets=True)
+    assert cfg.in_features == 7
+    d = small_batch
+    valid = d["valid"].copy()
+    valid[0, 0] = False  # channel 0 of sample 0 loses its peak
+    valid[:, 3::11] = False
+    f = np.asarray(cn.corrnet_features(d["uv"], d["xyz"], jnp.asarray(valid), d["xyz_centre"],
+                                       d["xyz_scale"], config=cfg))
+    uvn = f[..., :2].reshape(B, 8, NCH, 2)
+    v = valid.reshape(B, 8, NCH)
+    ref = np.where((v & v[..., :1])[..., None], uvn - uvn[:, :, :1], 0.0).reshape(B, -1, 2)
+    np.testing.assert_allclose(f[..., 5:], ref, atol=1e-6)
+    assert np.all(f[0, :NCH, 5:] == 0) and np.abs(f[1, :NCH, 5:]).max() > 0.1
+    uv2 = 3.7 * d["uv"] @ np.array([[0.6, -0.8], [0.8, 0.6]], np.float32).T + 250.0
+    f2 = cn.corrnet_features(jnp.asarray(uv2), d["xyz"], jnp.asarray(valid), d["xyz_centre"],
+                             d["xyz_scale"], config=cfg)
+    # Rotation turns the uv and offset columns; their norms are frame-free.
+    norm = lambda a, i: np.linalg.norm(np.asarray(a)[..., i:i + 2], axis=-1)  # noqa: E731
+    for i in (0, 5):
+        np.testing.assert_allclose(norm(f2, i), norm(f, i), atol=1e-4)
 
 
 def test_corrnet_pose_few_points():

@@ -11,13 +11,19 @@ is per point except the two normalisations, which honour the validity mask: mask
 points add nothing to the statistics, their activations are held at zero, and their
 inputs get no gradient, so a pool's fixed 8 * N_ch slots may be partly empty.
 
-Inputs (corrnet_features): (u, v) normalised per sample Hartley-style (masked centroid to
+Inputs (corrnet_features): CNe's five, plus optionally (`channel_offsets`, our addition;
+train.corrnet_task turns it on and says why) each point's normalised uv minus its
+channel's peak. (u, v) normalised per sample Hartley-style (masked centroid to
 0, RMS distance to 1, `uv_norm="hartley"`, default) or by the window (`"window"`, (u -
 S/2) / (S/2)); (x, y, z) minus the box centre over half the box diagonal (corners have
 norm 1); the heatmap confidence as an optional 6th input (`use_confidence`, off: the
 training sets only model it). Hartley is the default because it makes the net blind to
 which pixel frame (window or image) and scale a pool comes in: CNe fed K-normalised
 coordinates for the same reason, and the training windows vary in scale anyway.
+
+Pose (corrnet_pose): weighted PnP on the top-weighted points, ranked within each corner's
+channel by default (top_weight_mask): ranked over the whole pool, a net that favours a
+few clusters hands the PnP fewer than 6 corners.
 
 Loss (eq. 7, 8), per sample, averaged over the batch:
     L = alpha * L_cla + beta * [step >= warmup] * L_geo
@@ -77,6 +83,8 @@ class CorrNetConfig:
     geo_mode: str = "true"  # "true" (default, see module docstring) or "paper"
     geo_clip_px: float = 100.0  # per-point reprojection error cap in L_geo (px)
     top_fraction: float = 0.25  # corrnet_pose: share of valid points kept, by weight
+    top_per_channel: bool = True  # ... of each channel's valid points (see top_weight_mask)
+    channel_offsets: bool = False  # 2 more inputs: uv minus its channel's peak (normalised)
 
     def __post_init__(self):
         if self.uv_norm not in ("hartley", "window"):
@@ -91,8 +99,12 @@ class CorrNetConfig:
 
     @property
     def in_features(self) -> int:
-        return 6 if self.use_confidence else 5
+        return 5 + int(self.use_confidence) + 2 * int(self.channel_offsets)
 
+
+CHANNELS = 8
+"""A pool is channel-major: CHANNELS (the 8 box corners) runs of N_ch slots, slot 0 of each
+its selected peak (pipeline.hypotheses lays pools out so, data.correspondences too)."""
 
 _CONFIGS = {
     "paper": CorrNetConfig(),
@@ -208,11 +220,23 @@ def corrnet_features(uv, xyz, valid, xyz_centre, xyz_scale, confidence=None, *,
         uvn = (uv - (half - 0.5)) / half
     xyzn = (xyz - xyz_centre[..., None, :]) / xyz_scale[..., None, None]
     parts = [uvn, xyzn]
+    if config.channel_offsets:
+        parts.append(peak_offsets(uvn, valid))
     if config.use_confidence:
         if confidence is None:
             raise ValueError("config.use_confidence is set but no confidence was given")
         parts.append(confidence[..., None].astype(uv.dtype))
     return jnp.where(m, jnp.concatenate(parts, axis=-1), 0.0)
+
+
+def peak_offsets(uvn, valid, channels=CHANNELS):
+    """Each point's normalised uv minus its channel's peak (slot 0) -> (...,N,2); 0 at masked
+    points and in channels whose peak is masked. uvn (...,N,2), N = channels * N_ch."""
+    shape = uvn.shape
+    u = uvn.reshape(shape[:-2] + (channels, -1, 2))
+    v = valid.reshape(shape[:-2] + (channels, -1))
+    ok = v & v[..., :1]
+    return jnp.where(ok[..., None], u - u[..., :1, :], 0.0).reshape(shape)
 
 
 def batch_features(batch, config: CorrNetConfig):
@@ -326,10 +350,22 @@ def loss_fn(graphdef, state, batch, step, config: CorrNetConfig, alpha=None, bet
     return loss, (new_state, metrics)
 
 
-def top_weight_mask(weights, valid, top_fraction, min_points=6):
-    """The "higher confidence" selection (sec. 3.3): valid points with positive weight
-    among the ceil(top_fraction * n_valid) largest (at least min_points; ties kept).
-    weights, valid (...,N) -> (...,N) bool. Static shapes: a threshold, not a gather."""
+def top_weight_mask(weights, valid, top_fraction, min_points=6, channels=None):
+    """The "higher confidence" selection (sec. 3.3): valid points with positive weight among
+    the ceil(top_fraction * n_valid) largest (ties kept). weights, valid (...,N) -> (...,N)
+    bool. Static shapes: a threshold, not a gather.
+
+    channels=None ranks the whole pool (at least min_points kept); channels=C ranks each of
+    the C channel-major runs on its own (at least 1 per channel), so every corner with a
+    positive weight keeps a share. Ranked globally, a net whose weights favour a few
+    clusters hands the PnP fewer than 6 corners: 69% of the held-out pools of the demo's
+    CorrNet at top_fraction 0.25 (2-D 5 px 1.6% globally, 19% per channel).
+    """
+    if channels is not None:
+        shape = weights.shape
+        grouped = top_weight_mask(weights.reshape(shape[:-1] + (channels, -1)),
+                                  valid.reshape(shape[:-1] + (channels, -1)), top_fraction, 1)
+        return grouped.reshape(shape)
     w = jnp.where(valid, weights, -jnp.inf)
     n_valid = jnp.sum(valid, axis=-1)
     k = jnp.ceil(top_fraction * n_valid.astype(jnp.float32)).astype(jnp.int32)
@@ -340,7 +376,7 @@ def top_weight_mask(weights, valid, top_fraction, min_points=6):
 
 
 def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_fraction,
-                 refine_steps=REFINE_STEPS, method="inverse"):
+                 refine_steps=REFINE_STEPS, method="inverse", per_channel=True):
     """Pose from CorrNet's weights: geometry.solve_pnp_with_info on the top-weighted
     correspondences (top_weight_mask), each keeping its weight.
 
@@ -349,8 +385,10 @@ def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_frac
     -> R (...,3,3), t (...,3), ok (...,) bool. ok is False for degenerate input (fewer than
     6 distinct selected 3-D points, a degenerate DLT); R, t are then finite but
     meaningless. method: the DLT's eigen-solver (geometry.linalg.smallest_eigenvector).
+    per_channel: rank within each of the CHANNELS runs (top_weight_mask); False: the pool.
     """
-    sel = top_weight_mask(weights, valid, top_fraction)
+    sel = top_weight_mask(weights, valid, top_fraction,
+                          channels=CHANNELS if per_channel else None)
     w = jnp.where(sel, weights, 0.0)
     R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
     ok = info["valid"] & (distinct_points(xyz, sel) >= 6)

@@ -135,7 +135,8 @@ def _score_jnp(scoring, net, c, corr, K, box):
     w = corrnet_lib.weights_from_logits(logits, valid)
     frac = net.config.top_fraction if c.top_fraction is None else c.top_fraction
     R, t, ok = corrnet_lib.corrnet_pose(w, corr["uv_image"], corr["xyz"], valid, K, frac,
-                                        method=c.solver)
+                                        method=c.solver,
+                                        per_channel=net.config.top_per_channel)
     return R, t, ok, w
 
 

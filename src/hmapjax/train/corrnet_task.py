@@ -33,21 +33,35 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     """config.corrnet: model (corrnet_config name), correlation (True: CorrNet, False:
     CorrNet w/o CC, sec. 4.3), box mins/sizes (mm; a LineMOD-sized default), the
     generator's noise_px / peak_noise_px / wrong_peak_fraction / random_fraction,
-    warmup_steps (classification only before), alpha / beta (eq. 8), top_fraction (pose
-    selection), eval_size (held-out sets)."""
+    warmup_steps (classification only before), alpha / beta (eq. 8), top_fraction and
+    top_per_channel (pose selection, models.corrnet.top_weight_mask), channel_offsets,
+    eval_size (held-out sets).
+
+    channel_offsets=True (our choice; the paper feeds CNe's five inputs only): each point
+    also gets its offset from its channel's peak (models.corrnet.peak_offsets). A CNe
+    mixes points only through its context norms, so it must first learn to cluster the
+    pool by corner; the offset hands it the cluster. Measured with the demo's small
+    CorrNet (800 steps, lmo-tiny object 2's box, held-out synthetic sets; 2-core CPU):
+    inlier AUC 0.62 -> 0.87, 2-D 5 px 19% -> 32% (RANSAC 94% on the same pools); on
+    real stage-1 pools (README "Results") max + CorrNet 0% -> 28%. False: the paper's
+    inputs (the ablation)."""
     return ml_collections.ConfigDict(dict(
         model="paper", correlation=True, mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
         noise_px=0.3, peak_noise_px=2.0, wrong_peak_fraction=0.1, random_fraction=0.1,
-        warmup_steps=2000, alpha=1.0, beta=0.15, top_fraction=0.25, eval_size=256,
+        warmup_steps=2000, alpha=1.0, beta=0.15, top_fraction=0.25, top_per_channel=True,
+        channel_offsets=True, eval_size=256,
     ))
 
 
 class CorrNetTask:
     def __init__(self, config):
         self.cc = config.corrnet
-        self.net = corrnet.corrnet_config(self.cc.model, warmup_steps=self.cc.warmup_steps,
-                                          alpha=self.cc.alpha, beta=self.cc.beta,
-                                          top_fraction=self.cc.top_fraction)
+        self.net = corrnet.corrnet_config(
+            self.cc.model, warmup_steps=self.cc.warmup_steps, alpha=self.cc.alpha,
+            beta=self.cc.beta, top_fraction=self.cc.top_fraction,
+            # runs written before these keys existed: the CNe inputs, per-channel ranking
+            channel_offsets=self.cc.get("channel_offsets", False),
+            top_per_channel=self.cc.get("top_per_channel", True))
 
     def _sets(self, key, n, correlation):
         c = self.cc
@@ -97,7 +111,7 @@ def eval_poses(graphdef, state, b, net):
     logits = model(corrnet.batch_features(b, net), b["valid"], train=False)
     w = corrnet.weights_from_logits(logits, b["valid"])
     pose = corrnet.corrnet_pose(w, b["uv"], b["xyz"], b["valid"], b["K"], net.top_fraction,
-                                method="eigh")
+                                method="eigh", per_channel=net.top_per_channel)
     dlt = dlt_all(b["uv"], b["xyz"], b["valid"], b["K"], refine_steps=REFINE_STEPS,
                   method="eigh")
     return w, pose, dlt
