@@ -10,7 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, find_peaks, global_max, merge_heatmaps
+from hmapjax.data.heatmaps import (
+    SIGMA,
+    corner_heatmaps,
+    corner_inside,
+    find_peaks,
+    global_max,
+    merge_heatmaps,
+)
 
 S = 128
 
@@ -77,6 +84,18 @@ def test_outside_corners_masked_and_zero():
     outside = ~np.asarray(out["inside"])
     assert np.all(h[..., outside] == 0.0)  # even [-1, 5] and [-3, -3], whose tails reach in
     assert np.all(h[..., ~outside].max(axis=(0, 1)) == 1.0)
+    np.testing.assert_array_equal(corner_inside(uv), out["inside"])
+
+
+def test_false_selections_count_the_channels_heatmaps_have():
+    """The eval harness's FPS counts exactly the channels corner_inside admits (the rule the
+    GT heatmaps and the grouping task use): corners at -0.5 and 127.49 px count, a corner
+    at 127.6 px does not, whatever is selected there."""
+    from hmapjax.pipeline.report import false_selections
+
+    gt = np.array([[[-0.5, 3.0], [127.49, 64.0], [127.6, 64.0], [64.0, 64.0]]], np.float32)
+    sel = np.array([[[-0.5, 3.0], [100.0, 64.0], [0.0, 0.0], [64.0, 64.0]]], np.float32)
+    assert false_selections(sel, gt) == pytest.approx(100 / 3)  # 1 wrong of 3 counted
 
 
 def test_corner_heatmaps_batched_and_traces():

@@ -27,6 +27,15 @@ sigma separation), which happens for box edges seen end-on. Keep it a parameter.
 
 
 @partial(jax.jit, static_argnames=("size",))
+def corner_inside(uv, size=WINDOW_SIZE):
+    """(...,C) bool: the corner uv (...,C,2) lies in a size x size window, i.e. its nearest
+    pixel exists (-0.5 <= u < size - 0.5, same for v) and uv is finite. The one rule for
+    which channels have a corner to select: GT heatmaps, the grouping caches and the
+    false-selection counts of training and of the eval harness all use it."""
+    uv = jnp.asarray(uv)
+    return jnp.all(jnp.isfinite(uv) & (uv >= -0.5) & (uv < size - 0.5), axis=-1)
+
+
 def corner_heatmaps(uv, size=WINDOW_SIZE, sigma=SIGMA):
     """Ground-truth heatmaps of corner projections (paper sec. 3.2).
 
@@ -47,8 +56,7 @@ def corner_heatmaps(uv, size=WINDOW_SIZE, sigma=SIGMA):
     sigma: a scalar (may be traced; a sweep may vary it without recompiling).
     """
     uv = jnp.asarray(uv).astype(jnp.float32)
-    lo, hi = -0.5, size - 0.5
-    inside = jnp.all(jnp.isfinite(uv) & (uv >= lo) & (uv < hi), axis=-1)
+    inside = corner_inside(uv, size)
     uv = jnp.where(inside[..., None], uv, 0.0)
     grid = jnp.arange(size, dtype=jnp.float32)
     # Separable: the 2-D Gaussian is the outer product of two 1-D ones, and normalising

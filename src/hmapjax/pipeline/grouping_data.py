@@ -21,16 +21,13 @@ from tqdm import tqdm
 
 from hmapjax.data.crop_pool import load_pool
 from hmapjax.data.heatmap_cache import write_cache
+from hmapjax.data.heatmaps import corner_inside
 from hmapjax.pipeline.estimator import Estimator
 from hmapjax.pipeline.evaluate import oracle_windows
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
 CHUNK = 64
 """Windows per cache chunk (64 x 128 x 128 x 8 bytes = 8 MB)."""
-
-
-def _inside(uv, size):
-    return np.all(np.isfinite(uv) & (uv >= -0.5) & (uv < size - 0.5), axis=-1)
 
 
 def _window_sets(est: Estimator, obj_id: int, windows, pool: bool, max_windows):
@@ -69,7 +66,8 @@ def write_stage1_cache(stage1_workdir, out_dir, windows=(), pool: bool = False,
                 hm, _ = est.heatmaps(obj_id, ims, jnp.tile(jnp.eye(3), (len(ims), 1, 1)))
                 uv128 = uv[i:i + CHUNK] * f + (f - 1) / 2
                 yield {"heatmaps": np.asarray(hm), "uv": uv128.astype(np.float32),
-                       "inside": _inside(uv128, BACKEND_SIZE), "ids": ids[i:i + CHUNK]}
+                       "inside": np.asarray(corner_inside(uv128, BACKEND_SIZE)),
+                       "ids": ids[i:i + CHUNK]}
 
     meta = {"workdir": str(stage1_workdir), "step": s1.step,
             "dataset": ";".join(str(d) for d, _ in windows) or "crop pool",

@@ -28,6 +28,7 @@ import numpy as np
 from hmapjax import viz
 from hmapjax.data import bop
 from hmapjax.data.bop_write import atomic_write, write_results_csv
+from hmapjax.data.heatmaps import corner_inside
 from hmapjax.metrics import false_projection_selections
 from hmapjax.pipeline.backend import METHODS
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
@@ -98,8 +99,9 @@ def false_selections(sel_uv, uv_gt, size=BACKEND_SIZE) -> float:
     """False projection selections per 100 channels (sec. 4.2, fig. 4-5): a channel's
     selected peak more than 10 px (BACKEND_SIZE window px, the paper's 128 px windows)
     from its GT corner; channels whose GT corner lies outside the window are not counted
-    (there is nothing to select), occluded ones inside it are (the paper's point)."""
-    inside = np.all((uv_gt >= 0) & (uv_gt <= size - 1), axis=-1)
+    (there is nothing to select; data.heatmaps.corner_inside, as the grouping task counts),
+    occluded ones inside it are (the paper's point)."""
+    inside = corner_inside(jnp.asarray(uv_gt, jnp.float32), size)
     return float(false_projection_selections(jnp.asarray(sel_uv, jnp.float32),
                                              jnp.asarray(uv_gt, jnp.float32), 10.0, inside))
 
