@@ -12,7 +12,10 @@
    (experiments/corrnet.py:cc-small / nocc-small) in OUT/corrnet and OUT/corrnet_nocc;
 5. evaluates every method on the test split's oracle windows (`hmapjax eval`) into
    OUT/eval/lmo-tiny-test/ and prints the table: DeepHMap (max + RANSAC) against
-   DeepHMap++ (PG + CorrNet), whichever wins.
+   DeepHMap++ (PG + CorrNet), whichever wins; then each learned stage scored on its own
+   held-out data (stages.md: stage 1's peak error, the PG's FPS against max, CorrNet
+   against RANSAC on synthetic pools), which says what each stage learned even when the
+   short stage 1 leaves every pose failing.
 
 Finished stages are reused (a stage whose last checkpoint exists is not retrained; a
 killed one resumes). --quick runs each stage's `test` config (a few steps): what the
@@ -61,6 +64,39 @@ def _train(spec, overrides, workdir: Path, log, quick=False):
     t0 = time.perf_counter()
     train(config, workdir)
     log(f"  {workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
+
+
+def _last_eval(workdir: Path) -> dict:
+    """The last evaluation a train workdir logged ({} if none)."""
+    import json
+
+    log_path = workdir / "log.jsonl"
+    evals = [json.loads(x)["eval"] for x in log_path.read_text().splitlines()
+             if '"eval"' in x] if log_path.exists() else []
+    return evals[-1] if evals else {}
+
+
+def stage_table(out: Path, stage1: Path) -> str:
+    """Each learned stage scored on its own held-out data, from the runs' last evaluations:
+    what the stages learned even when stage 1 is too weak for any pose to pass."""
+    def pct(d, k):
+        return f"{100 * d[k]:.1f}%" if d.get(k) is not None else "n/a"
+
+    s1, pg = _last_eval(stage1), _last_eval(out / "grouping")
+    cc, free = _last_eval(out / "corrnet"), _last_eval(out / "corrnet_nocc")
+    peak = s1.get("test/peak_err_px")
+    rows = [
+        "| stage | held-out data | learned | baseline |", "|---|---|---|---|",
+        f"| 1: heatmaps | test oracle windows | median peak error "
+        f"{'n/a' if peak is None else f'{peak:.1f} px'} | chance ~30 px |",
+        f"| 2: PG | cached stage-1 heatmaps | FPS {pg.get('fps_pg', float('nan')):.1f} "
+        f"/ 100 ch. | max: {pg.get('fps_max', float('nan')):.1f} |",
+        f"| 3: CorrNet | synthetic pools (CC) | 2-D 5 px {pct(cc, 'corrnet_proj2d_5px')} "
+        f"| RANSAC {pct(cc, 'ransac_proj2d_5px')} |",
+        f"| 3: CorrNet w/o CC | synthetic pools (free 3-D points) | 2-D 5 px "
+        f"{pct(free, 'corrnet_proj2d_5px')} | RANSAC {pct(free, 'ransac_proj2d_5px')} |",
+    ]
+    return "\n".join(rows)
 
 
 def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
@@ -133,6 +169,10 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
     log("")
     log(summary["verdict"])
     log(report.runtime_table(ev.timings_ms, ev.device))
+    stages = stage_table(out, s1)
+    report.write_text(dest / "stages.md", "# Each stage on its own held-out data (synthetic)"
+                      "\n\n" + stages + "\n")
+    log("Each stage on its own held-out data (synthetic):\n" + stages)
     log(f"All of it (synthetic data, not LineMOD) in {dest}/; total "
         f"{time.perf_counter() - t_all:.0f} s")
     return summary

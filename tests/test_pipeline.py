@@ -63,6 +63,12 @@ def test_demo_chain_writes_every_artefact(demo_run, lmo_tiny):
     assert all(m.label in table for m in METHODS.values())
     runtime = (ev / "runtime.md").read_text()
     assert "heatmaps (64 patches)" in runtime and "CorrNet + pose" in runtime
+    # Each stage's own held-out score, as its run logged it (here: the 6-step test runs).
+    stages = [x for x in (ev / "stages.md").read_text().splitlines()
+              if x.startswith("| 3: CorrNet |")]
+    logged = (out / "corrnet" / "log.jsonl").read_text().splitlines()
+    last = [json.loads(x)["eval"] for x in logged if '"eval"' in x][-1]
+    assert len(stages) == 1 and f"RANSAC {100 * last['ransac_proj2d_5px']:.1f}%" in stages[0]
 
 
 def _hand_built(lmo_tiny, dst, shift_width=0):
