@@ -47,7 +47,8 @@ def get_config(arg=None):
 
 
 def sweep():
-    """Loss weights to compare (one run each), and the paper's CNe inputs (no peak
-    offsets) and its pool-wide top-weight ranking as ablations."""
+    """Loss weights to compare (one run each), and as ablations the paper's CNe (no peak
+    offsets, no channel check) and its pool-wide top-weight ranking."""
     return ([{"corrnet.beta": b} for b in (0.0, 0.15, 0.5)]
-            + [{"corrnet.channel_offsets": False}, {"corrnet.top_per_channel": False}])
+            + [{"corrnet.channel_offsets": False}, {"corrnet.channel_check": False},
+               {"corrnet.top_per_channel": False}])

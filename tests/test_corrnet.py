@@ -227,6 +227,55 @@ def test_loss_decreases_and_warmup_does_not_recompile(net, small_batch):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
 
 
+def test_channel_check_labels_masks_and_learning(big_set):
+    """ChannelCheck: its labels (a channel is good when it holds an inlier) agree with the
+    generator's own wrong-peak flags; masked points do not move its logits; on a fixed
+    batch its BCE falls from the prior and it ranks the wrong channels first."""
+    correlation, d = big_set
+    good, has = (np.asarray(x) for x in cn.channel_labels(d["inlier"], d["valid"]))
+    wrong = d["wrong_channel"]
+    assert has.mean() > 0.95 and 0.05 < (wrong & has).sum() / has.sum() < 0.15
+    assert np.mean((good == ~wrong)[has]) > 0.99
+    cfg = cn.corrnet_config("small", channel_offsets=True, channel_check=True)
+    gd, st = cn.init(cfg, jax.random.key(1))
+    n = 64
+    b = {k: jnp.asarray(v[:n]) if np.ndim(v) > 1 or k == "xyz_scale" else v
+         for k, v in d.items()}
+    feats = cn.batch_features(b, cfg)
+    valid = np.asarray(b["valid"]).copy()
+    valid[:, 7::13] = False  # never a peak slot (multiples of NCH = 60)
+    f2 = np.asarray(feats).copy()
+    f2[~valid] = 1e3
+    model = nnx.merge(gd, st)
+    _, ch1 = model(feats, jnp.asarray(valid), return_channels=True)
+    _, ch2 = model(jnp.asarray(f2), jnp.asarray(valid), return_channels=True)
+    np.testing.assert_allclose(np.asarray(ch1), np.asarray(ch2), atol=1e-5)
+    params, rest = nnx.split_state(st, nnx.Param, ...)
+    opt = optax.adam(3e-3)
+
+    def loss(p):
+        _, ch = nnx.merge(gd, p, rest)(feats, b["valid"], return_channels=True)
+        return jnp.mean(cn.channel_loss(ch, b["inlier"], b["valid"])), ch
+
+    @jax.jit
+    def step(p, o):
+        (val, ch), g = jax.value_and_grad(loss, has_aux=True)(p)
+        with jax.numpy_dtype_promotion("standard"):
+            upd, o = opt.update(g, o, p)
+        return optax.apply_updates(p, upd), o, val, ch
+
+    o = opt.init(params)
+    hist = []
+    for _ in range(150):
+        params, o, val, ch = step(params, o)
+        hist.append(float(val))
+    g, h = (np.asarray(x) for x in cn.channel_labels(b["inlier"], b["valid"]))
+    prior = -np.mean(g[h]) * np.log(np.mean(g[h])) - np.mean(~g[h]) * np.log(np.mean(~g[h]))
+    assert hist[0] > 0.8 * prior and hist[-1] < 0.3 * prior
+    ch = np.asarray(ch)
+    assert ch[h & ~g].max() < np.median(ch[h & g])  # every wrong channel below most good ones
+
+
 def test_geometric_gradient_finite_on_degenerate_pools(small_batch):
     d = jax.tree.map(jnp.asarray, small_batch)
     n = 8 * NS

@@ -46,6 +46,11 @@ Loss (eq. 7, 8), per sample, averaged over the batch:
     gradients stay finite when only a few weights are non-zero.
   The switch is a traced comparison of `step` with `warmup_steps`: no recompile.
 
+Whole-cluster check (`channel_check`, our addition; ChannelCheck): an MLP over the 8
+peaks in corner order gives each channel a logit that its cluster holds the corner,
+trained by its own BCE (channel_loss) and fed to every point of the channel as one more
+input.
+
 Functional use as in models.hourglass: `graphdef, state = init(config, key)` once, then
 `apply(graphdef, state, features, valid, train)` under plain jax.jit.
 """
@@ -85,6 +90,9 @@ class CorrNetConfig:
     top_fraction: float = 0.25  # corrnet_pose: share of valid points kept, by weight
     top_per_channel: bool = True  # ... of each channel's valid points (see top_weight_mask)
     channel_offsets: bool = False  # 2 more inputs: uv minus its channel's peak (normalised)
+    channel_check: bool = False  # a channel-level MLP on the 8 peaks (ChannelCheck)
+    check_width: int = 256  # its hidden width
+    check_weight: float = 1.0  # its BCE's weight in the loss (gamma)
 
     def __post_init__(self):
         if self.uv_norm not in ("hartley", "window"):
@@ -159,22 +167,61 @@ class _Block(nnx.Module):
         return x + self.b(self.a(x, mask, train), mask, train)
 
 
+class ChannelCheck(nnx.Module):
+    """Whole-cluster verification (our addition, `channel_check`): an MLP over the pool's 8
+    peaks at once -> a logit per channel that its cluster holds the corner.
+
+    A CNe scores points; a wrong-peak channel is a tight, well-formed cluster at the wrong
+    place, and only its disagreement with the other corners under one projection shows
+    it. Channel c is always box corner c, so the 8 peaks in channel order (normalised uv,
+    normalised corner xyz, a validity flag: 8 x 6 inputs) are a fixed-layout vector that
+    an MLP maps to per-channel logits. The pool's point features get the channel's logit
+    as one more input, so the point net can drop a rejected cluster."""
+
+    def __init__(self, config: CorrNetConfig, rngs: nnx.Rngs):
+        h = config.check_width
+        self.l1 = nnx.Linear(CHANNELS * 6, h, rngs=rngs)
+        self.l2 = nnx.Linear(h, h, rngs=rngs)
+        self.out = nnx.Linear(h, CHANNELS, rngs=rngs)
+
+    def __call__(self, features, valid):
+        shape = valid.shape[:-1]
+        peak = features.reshape(shape + (CHANNELS, -1, features.shape[-1]))[..., 0, :5]
+        ok = valid.reshape(shape + (CHANNELS, -1))[..., 0]
+        x = jnp.concatenate([jnp.where(ok[..., None], peak, 0.0),
+                             ok[..., None].astype(peak.dtype)], -1)
+        x = nnx.relu(self.l1(x.reshape(shape + (CHANNELS * 6,))))
+        return jnp.where(ok, self.out(nnx.relu(self.l2(x))), 0.0)
+
+
 class CorrNet(nnx.Module):
-    """features (B,N,F), valid (B,N) bool -> logits (B,N) (0 at masked points)."""
+    """features (B,N,F), valid (B,N) bool -> logits (B,N) (0 at masked points); with
+    return_channels, (logits, channel logits (B,8)) (zeros without channel_check)."""
 
     def __init__(self, config: CorrNetConfig, *, rngs: nnx.Rngs):
         c = config.channels
         self.config = config
-        self.stem = nnx.Linear(config.in_features, c, rngs=rngs)
+        self.check = ChannelCheck(config, rngs) if config.channel_check else None
+        self.stem = nnx.Linear(config.in_features + int(config.channel_check), c, rngs=rngs)
         self.blocks = nnx.List([_Block(c, config, rngs) for _ in range(config.blocks)])
         self.head = nnx.Linear(c, 1, rngs=rngs)
 
-    def __call__(self, features, valid, train: bool = False):
+    def __call__(self, features, valid, train: bool = False, return_channels: bool = False):
         m = valid[..., None]
-        x = jnp.where(m, self.stem(jnp.where(m, features, 0.0)), 0.0)
+        features = jnp.where(m, features, 0.0)
+        ch = jnp.zeros(valid.shape[:-1] + (CHANNELS,), features.dtype)
+        if self.check is not None:
+            ch = self.check(features, valid)
+            # The check learns from its own BCE only: the point loss's gradient through
+            # this input (480 points against 8 channels) kept it at the prior.
+            per_point = jnp.repeat(jax.lax.stop_gradient(ch), valid.shape[-1] // CHANNELS, -1)
+            features = jnp.concatenate([features, jnp.where(valid, per_point, 0.0)[..., None]],
+                                       -1)
+        x = jnp.where(m, self.stem(features), 0.0)
         for block in self.blocks:
             x = block(x, valid, train)
-        return jnp.where(valid, self.head(x)[..., 0], 0.0)
+        logits = jnp.where(valid, self.head(x)[..., 0], 0.0)
+        return (logits, ch) if return_channels else logits
 
 
 def init(config: CorrNetConfig, key):
@@ -258,6 +305,24 @@ def classification_loss(logits, inlier, valid):
             + 0.5 * jnp.sum(jnp.where(neg, l_neg, 0.0), -1) / n_neg)
 
 
+def channel_labels(inlier, valid, channels=CHANNELS):
+    """(good (...,C) bool, has_peak (...,C) bool): a channel is good when any of its valid
+    points is an inlier (a wrong-peak cluster, displaced by more than R + tau, holds none;
+    a right one holds ~(tau / R)^2 of its points), and counted when its peak is valid."""
+    shape = valid.shape[:-1] + (channels, -1)
+    v = valid.reshape(shape)
+    return jnp.any(inlier.reshape(shape) & v, -1), v[..., 0]
+
+
+def channel_loss(channel_logits, inlier, valid):
+    """ChannelCheck's BCE per sample (...,): mean over the channels with a valid peak of
+    -log sigmoid(+-logit) against channel_labels."""
+    good, has = channel_labels(inlier, valid)
+    bce = jnp.where(good, jax.nn.softplus(-channel_logits), jax.nn.softplus(channel_logits))
+    n = jnp.maximum(jnp.sum(has, -1), 1).astype(bce.dtype)
+    return jnp.sum(jnp.where(has, bce, 0.0), -1) / n
+
+
 def _reprojection_error(P, xyz, target, clip_px):
     """||pi(P X_i) - target_i|| (...,N), capped at clip_px, finite with finite gradients
     also for points at or behind the camera plane (those get clip_px)."""
@@ -309,13 +374,15 @@ def geometric_loss(weights, uv, xyz, valid, inlier, uv_true, clip_px=100.0, mode
 
 
 def corrnet_loss(logits, batch, step, alpha=1.0, beta=0.15, warmup_steps=0, clip_px=100.0,
-                 mode="true"):
+                 mode="true", channel_logits=None, check_weight=1.0):
     """The hybrid loss (eq. 8), averaged over the batch -> (loss, metrics dict).
 
     logits (B,N); batch: uv, xyz, valid, inlier, uv_true as data.correspondences returns
     them; step: the training step (traced); the geometric term counts from step >=
     warmup_steps. alpha, beta, warmup_steps may be traced. The geometric mean runs over
     the samples with a non-degenerate DLT (metrics["geo_ok"] their share).
+    channel_logits (B,8): ChannelCheck's, when the net has one; adds check_weight x
+    channel_loss (from step 0: the point net learns to use it while it forms).
     """
     valid, inlier = batch["valid"], batch["inlier"]
     w = weights_from_logits(logits, valid)
@@ -329,25 +396,17 @@ def corrnet_loss(logits, batch, step, alpha=1.0, beta=0.15, warmup_steps=0, clip
     pred = (w > 0) & valid
     tp = jnp.sum(pred & inlier)
     metrics = {
-        "loss": loss, "cla": cla, "geo": geo, "geo_on": on, "geo_ok": jnp.mean(okf),
+        "cla": cla, "geo": geo, "geo_on": on, "geo_ok": jnp.mean(okf),
         "precision": tp / jnp.maximum(jnp.sum(pred), 1),
         "recall": tp / jnp.maximum(jnp.sum(inlier & valid), 1),
     }
-    return loss, metrics
-
-
-def loss_fn(graphdef, state, batch, step, config: CorrNetConfig, alpha=None, beta=None,
-            train=True):
-    """Forward + corrnet_loss -> (loss, (new_state, metrics)), for jax.value_and_grad
-    with has_aux over `state` (or its nnx.Param part, merged back by the caller).
-    alpha / beta default to the config's and may be traced."""
-    feats = batch_features(batch, config)
-    logits, new_state = apply(graphdef, state, feats, batch["valid"], train)
-    loss, metrics = corrnet_loss(
-        logits, batch, step, config.alpha if alpha is None else alpha,
-        config.beta if beta is None else beta, config.warmup_steps, config.geo_clip_px,
-        config.geo_mode)
-    return loss, (new_state, metrics)
+    if channel_logits is not None:
+        check = jnp.mean(channel_loss(channel_logits, inlier, valid))
+        loss = loss + check_weight * check
+        good, has = channel_labels(inlier, valid)
+        hit = has & ((channel_logits > 0) == good)
+        metrics.update(check=check, check_acc=jnp.sum(hit) / jnp.maximum(jnp.sum(has), 1))
+    return loss, {"loss": loss, **metrics}
 
 
 def top_weight_mask(weights, valid, top_fraction, min_points=6, channels=None):

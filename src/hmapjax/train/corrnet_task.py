@@ -35,7 +35,7 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     generator's noise_px / peak_noise_px / wrong_peak_fraction / random_fraction,
     warmup_steps (classification only before), alpha / beta (eq. 8), top_fraction and
     top_per_channel (pose selection, models.corrnet.top_weight_mask), channel_offsets,
-    eval_size (held-out sets).
+    channel_check, eval_size (held-out sets).
 
     channel_offsets=True (our choice; the paper feeds CNe's five inputs only): each point
     also gets its offset from its channel's peak (models.corrnet.peak_offsets). A CNe
@@ -44,12 +44,20 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     CorrNet (800 steps, lmo-tiny object 2's box, held-out synthetic sets; 2-core CPU):
     inlier AUC 0.62 -> 0.87, 2-D 5 px 19% -> 32% (RANSAC 94% on the same pools); on
     real stage-1 pools (README "Results") max + CorrNet 0% -> 28%. False: the paper's
-    inputs (the ablation)."""
+    inputs (the ablation).
+
+    channel_check=True (ours too): models.corrnet.ChannelCheck, an MLP over the 8 peaks in
+    corner order that rejects whole wrong-peak clusters, which no per-point score can
+    (they are tight, well-formed clusters in the wrong place). Same set-up: 2-D 5 px
+    32% -> 49% at 800 steps, 59% at 1600, 61% at 2400 (its channel accuracy 0.96 by
+    1600; it needs ~1000 steps of batch 32 to leave the prior). Without correlation
+    constraints it learns nothing (the 3-D points are new every sample), as the
+    paper's CC argument predicts."""
     return ml_collections.ConfigDict(dict(
         model="paper", correlation=True, mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
         noise_px=0.3, peak_noise_px=2.0, wrong_peak_fraction=0.1, random_fraction=0.1,
         warmup_steps=2000, alpha=1.0, beta=0.15, top_fraction=0.25, top_per_channel=True,
-        channel_offsets=True, eval_size=256,
+        channel_offsets=True, channel_check=True, eval_size=256,
     ))
 
 
@@ -61,6 +69,7 @@ class CorrNetTask:
             beta=self.cc.beta, top_fraction=self.cc.top_fraction,
             # runs written before these keys existed: the CNe inputs, per-channel ranking
             channel_offsets=self.cc.get("channel_offsets", False),
+            channel_check=self.cc.get("channel_check", False),
             top_per_channel=self.cc.get("top_per_channel", True))
 
     def _sets(self, key, n, correlation):
@@ -81,10 +90,13 @@ class CorrNetTask:
 
     def loss(self, model, batch, key):
         del key
-        logits = model(corrnet.batch_features(batch, self.net), batch["valid"], train=True)
+        logits, ch = model(corrnet.batch_features(batch, self.net), batch["valid"],
+                           train=True, return_channels=True)
         loss, m = corrnet.corrnet_loss(logits, batch, batch["step"], self.net.alpha,
                                        self.net.beta, self.net.warmup_steps,
-                                       self.net.geo_clip_px, self.net.geo_mode)
+                                       self.net.geo_clip_px, self.net.geo_mode,
+                                       ch if self.net.channel_check else None,
+                                       self.net.check_weight)
         return loss, {k: v for k, v in m.items() if k != "loss"}
 
     def evaluate(self, model, config):
