@@ -13,7 +13,10 @@ are untrained (this is a speed benchmark; accuracy needs a trained net). Rows:
   - OpenCV RANSAC loop: cv2.solvePnPRansac (EPnP, 500 iterations) on each window's pool.
 Times are medians over rounds; the first call (compile) is excluded; arrays are jit
 arguments. The paper's CorrNet + pose is 20 ms per window on a GTX 1080 Ti (table 4).
-Goal: vmapped >= 10x the Python loop's throughput.
+Goal: vmapped >= 10x the Python loop's throughput. The last line prints the network's
+arithmetic rate: on a CPU the "paper" net (~0.38 GFLOP per 480-point window) already runs
+near the cores' rate inside one window, so batching cannot add 10x there (measured on the
+2-core machine: 0.8x "paper", 2.6x "small"); the goal is one for a GPU.
 """
 
 import argparse
@@ -118,6 +121,11 @@ def main(argv=None):
     for name, t in (("backend, vmapped", t_b), ("backend, Python loop", t_l),
                     ("OpenCV RANSAC loop (same pools)", t_r)):
         print(f"{name:34s} {1e3 * t:9.1f} {1e3 * t / n:10.2f} {n / t:10.1f}")
+    linear = [(cfg.in_features, cfg.channels)] + [(cfg.channels, cfg.channels)] * (
+        2 * cfg.blocks) + [(cfg.channels, 1)]
+    gflop = 2e-9 * int(pool["valid"][0].size) * sum(a * b for a, b in linear)
+    print(f"CorrNet: {gflop:.3f} GFLOP per window; {gflop * n / t_b:.1f} GFLOP/s vmapped, "
+          f"{gflop * n / t_l:.1f} GFLOP/s in the loop (whole back-end time)")
     ratio = t_l / t_b
     print(f"vmapped / loop throughput: {ratio:.1f}x  [{'PASS' if ratio >= GOAL else 'FAIL'}] "
           f"goal >= {GOAL:.0f}x; paper: {PAPER_MS:.0f} ms per window for CorrNet + pose on a "
