@@ -30,8 +30,8 @@ median peak error on the lmo-tiny test windows at 1700 steps, 27.6 px at 2000 (c
 3000, 8.2 px and 24% max + PnP at 5000; README, "Results"). Evaluated once. Also tried
 (session 5, lmo-tiny test windows, median peak error at the last step; two runs at a
 time on the 2 cores): a constant lr of 3e-3 or 5e-3 for 1700 steps (27.8 / 29.5 px), and
-batch 32 for 3400 steps (the same time) with default or no augmentation (27.9 px at
-2550 / 23.8 px at 3400). None left the plateau, so it ends after a number of samples
+batch 32 for 3400 steps (the same time) with default or no augmentation (29.5 / 23.8
+px at 3400). None left the plateau, so it ends after a number of samples
 (~160k patches in the run that left it), not of steps or of learning-rate integral.
 
 args: tiny | demo | paper | test (a few steps, for the tests).
