@@ -48,8 +48,8 @@ def _finished(workdir: Path, steps: int) -> bool:
 CORRNET_DEMO = ["--config.steps=800", "--config.corrnet.warmup_steps=400",
                 "--config.eval_every=800", "--config.ckpt_every=400"]
 """The small CorrNets at 800 of their 3000 steps (~75 s each on 2 cores): the whole demo
-must fit 15 minutes. With peak offsets their inlier AUC is ~0.87 by step 500, and the pose
-is then capped by wrong-peak clusters, not by steps (README, "Stage 3")."""
+must fit 15 minutes. Their channel check has only begun to learn by then (2-D 5 px on
+held-out synthetic pools: 49% at 800 steps, 61% at 2400; README, "Stage 3")."""
 QUICK = ["--config.ckpt_every=6", "--config.eval_every=6"]
 """--quick: each stage's `test` config (6 steps) with one checkpoint and one evaluation."""
 
@@ -79,22 +79,24 @@ def _last_eval(workdir: Path) -> dict:
 def stage_table(out: Path, stage1: Path) -> str:
     """Each learned stage scored on its own held-out data, from the runs' last evaluations:
     what the stages learned even when stage 1 is too weak for any pose to pass."""
-    def pct(d, k):
-        return f"{100 * d[k]:.1f}%" if d.get(k) is not None else "n/a"
+    s1, pg, cc, free = (_last_eval(w) for w in (stage1, out / "grouping", out / "corrnet",
+                                                  out / "corrnet_nocc"))
 
-    s1, pg = _last_eval(stage1), _last_eval(out / "grouping")
-    cc, free = _last_eval(out / "corrnet"), _last_eval(out / "corrnet_nocc")
-    peak = s1.get("test/peak_err_px")
+    def val(ev, key, fmt):
+        return "n/a" if ev.get(key) is None else fmt.format(ev[key])
+
+    pct = "{:.1%}"
     rows = [
         "| stage | held-out data | learned | baseline |", "|---|---|---|---|",
         f"| 1: heatmaps | test oracle windows | median peak error "
-        f"{'n/a' if peak is None else f'{peak:.1f} px'} | chance ~30 px |",
-        f"| 2: PG | cached stage-1 heatmaps | FPS {pg.get('fps_pg', float('nan')):.1f} "
-        f"/ 100 ch. | max: {pg.get('fps_max', float('nan')):.1f} |",
-        f"| 3: CorrNet | synthetic pools (CC) | 2-D 5 px {pct(cc, 'corrnet_proj2d_5px')} "
-        f"| RANSAC {pct(cc, 'ransac_proj2d_5px')} |",
+        f"{val(s1, 'test/peak_err_px', '{:.1f} px')} | chance ~30 px |",
+        f"| 2: PG | cached stage-1 heatmaps | FPS {val(pg, 'fps_pg', '{:.1f}')} / 100 ch. "
+        f"| max: {val(pg, 'fps_max', '{:.1f}')} |",
+        f"| 3: CorrNet | synthetic pools (CC) | 2-D 5 px "
+        f"{val(cc, 'corrnet_proj2d_5px', pct)} | RANSAC {val(cc, 'ransac_proj2d_5px', pct)} |",
         f"| 3: CorrNet w/o CC | synthetic pools (free 3-D points) | 2-D 5 px "
-        f"{pct(free, 'corrnet_proj2d_5px')} | RANSAC {pct(free, 'ransac_proj2d_5px')} |",
+        f"{val(free, 'corrnet_proj2d_5px', pct)} "
+        f"| RANSAC {val(free, 'ransac_proj2d_5px', pct)} |",
     ]
     return "\n".join(rows)
 

@@ -26,7 +26,6 @@ peaks of corners closer than 2 sigma (two equal Gaussians become one peak below 
 sigma separation), which happens for box edges seen end-on. Keep it a parameter."""
 
 
-@partial(jax.jit, static_argnames=("size",))
 def corner_inside(uv, size=WINDOW_SIZE):
     """(...,C) bool: the corner uv (...,C,2) lies in a size x size window, i.e. its nearest
     pixel exists (-0.5 <= u < size - 0.5, same for v) and uv is finite. The one rule for
@@ -36,6 +35,7 @@ def corner_inside(uv, size=WINDOW_SIZE):
     return jnp.all(jnp.isfinite(uv) & (uv >= -0.5) & (uv < size - 0.5), axis=-1)
 
 
+@partial(jax.jit, static_argnames=("size",))
 def corner_heatmaps(uv, size=WINDOW_SIZE, sigma=SIGMA):
     """Ground-truth heatmaps of corner projections (paper sec. 3.2).
 
