@@ -560,3 +560,38 @@ def test_write_depth_range_and_image_dtype(tmp_path):
     with pytest.raises(ValueError, match="uint8 or uint16"):
         bop.write_image(tmp_path / "x.png", np.zeros((2, 2), np.float32))
     assert os.listdir(tmp_path) == []
+
+
+def _scene_with_images(root, split, scene_id, n):
+    K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    ims = [bop.SceneImage(i, K, 1.0, [bop.GTInstance(1, np.eye(3), np.array([0, 0, 500.0]),
+                                                     bop.GTInfo(np.array([1, 1, 4, 4]),
+                                                                np.array([1, 1, 4, 4]), 16,
+                                                                16, 16, 1.0))])
+           for i in range(n)]
+    bop.write_scene(bop.scene_path(root, split, scene_id), ims)
+
+
+def test_val_is_carved_from_train_when_absent(tmp_path):
+    # a real-layout folder (train and test, no val): val is every 10th train image of
+    # each scene, train the others, deterministic, and said
+    _scene_with_images(tmp_path, "train", 1, 25)
+    _scene_with_images(tmp_path, "train", 4, 9)
+    _scene_with_images(tmp_path, "test", 1, 3)
+    assert bop.carved_val(tmp_path)
+    val = bop.load_split(tmp_path, "val")
+    train = bop.load_split(tmp_path, "train")
+    assert [sorted(s.images) for s in val] == [[9, 19], []]
+    assert [len(s.images) for s in train] == [23, 9]
+    assert 9 not in train[0].images and 8 in train[0].images
+    assert [sorted(s.images) for s in bop.load_split(tmp_path, "test")] == [[0, 1, 2]]
+    assert "every 10th image" in bop.split_note(tmp_path, "val")
+    assert bop.split_note(tmp_path, "test") == ""
+    assert [im.im_id for _, im, _, _ in bop.iter_instances(tmp_path, "val", 1)] == [9, 19]
+    # with a val folder of its own, nothing is carved
+    _scene_with_images(tmp_path, "val", 1, 2)
+    assert not bop.carved_val(tmp_path)
+    assert [len(s.images) for s in bop.load_split(tmp_path, "train")] == [25, 9]
+    assert bop.split_note(tmp_path, "val") == ""
+    with pytest.raises(bop.BOPFormatError, match="nowhere"):
+        bop.load_split(tmp_path / "nowhere", "val")

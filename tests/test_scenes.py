@@ -184,3 +184,39 @@ def test_synth_with_user_meshes_imported_by_the_cli(tmp_path, capsys):
     rgb = bop.load_image(bop.scene_path(out, "test", 5), 0)
     mask = bop.load_mask(bop.scene_path(out, "test", 5), 0, 0)
     assert np.median(rgb[mask][:, 0]) > np.median(rgb[mask][:, 2])  # red, as imported
+
+
+def test_every_preset_writes_a_val_split_of_its_own(lmo_tiny, lm_tiny):
+    p = PRESETS["lmo-tiny"]
+    assert bop.list_scenes(lmo_tiny / "val") == [scenes.LMO_SCENE_ID]
+    val = bop.load_scene(bop.scene_path(lmo_tiny, "val", scenes.LMO_SCENE_ID))
+    test = bop.load_scene(bop.scene_path(lmo_tiny, "test", scenes.LMO_SCENE_ID))
+    assert len(val.images) == p.n_val == p.test_frames
+    # the same statistics (every object in every frame) but other frames: other poses
+    for im_v, im_t in zip(val.images.values(), test.images.values(), strict=True):
+        assert sorted(g.obj_id for g in im_v.gts) == sorted(g.obj_id for g in im_t.gts)
+        assert not np.allclose(im_v.gts[0].t, im_t.gts[0].t)
+    a = bop.load_image(val.path, 0)
+    assert not np.array_equal(a, bop.load_image(test.path, 0))
+    # lm-like presets: one val scene per object, its target alone annotated
+    models = bop.load_models(lm_tiny / "models")
+    assert bop.list_scenes(lm_tiny / "val") == sorted(models)
+    for sid in sorted(models):
+        sc = bop.load_scene(bop.scene_path(lm_tiny, "val", sid))
+        assert len(sc.images) == 2 and all([g.obj_id for g in im.gts] == [sid]
+                                           for im in sc.images.values())
+    # the reader sees it as any split
+    assert sum(1 for _ in bop.iter_instances(lmo_tiny, "val", 2, 0.0)) == p.n_val
+
+
+def test_split_frames_are_set_per_split(tmp_path):
+    from hmapjax.data.presets import with_frames
+
+    p = with_frames("lmo-tiny", 3, test=2, val=1)
+    assert (p.train_frames, p.test_frames, p.n_val) == (3, 2, 1)
+    assert with_frames("lm", None).n_val == PRESETS["lm"].test_frames
+    with pytest.raises(SynthError, match="val-frames"):
+        with_frames("lm", val=0)
+    # frames given either way write the same manifest (one dataset, one description)
+    assert scenes.synthesize(tmp_path / "a", "lm-tiny", frames=1, progress=False)
+    assert scenes.synthesize(tmp_path / "a", with_frames("lm-tiny", 1), progress=False)

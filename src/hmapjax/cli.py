@@ -29,25 +29,30 @@ def _cmd_check_bop(args):
         print(f"  obj {m.obj_id:3d}: {len(m.vertices):6d} vertices, diameter {m.diameter:7.1f} mm"
               f"{sym}{'' if m.colors is not None else ', no colours'}")
     for split in args.splits:
-        split_dir = root / split
-        if not split_dir.is_dir():
+        note = bop.split_note(root, split)
+        if not (root / split).is_dir() and not note:
             print(f"  split {split}: absent")
             continue
         n_img, objs = 0, Counter()
-        for sid in bop.list_scenes(split_dir):
-            scene = bop.load_scene(bop.scene_path(root, split, sid), require_gt=False)
+        scenes = bop.load_split(root, split, require_gt=False)
+        for scene in scenes:
             n_img += len(scene.images)
             objs.update(g.obj_id for im in scene.images.values() for g in im.gts)
-        print(f"  split {split}: {len(bop.list_scenes(split_dir))} scenes, {n_img} images, "
-              f"instances per object {dict(sorted(objs.items()))}")
+        print(f"  split {split}: {len(scenes)} scenes, {n_img} images, "
+              f"instances per object {dict(sorted(objs.items()))}"
+              + (f" ({note})" if note else ""))
     return 0
 
 
 def _cmd_synth(args):
     from hmapjax.data.scenes import synthesize
 
-    out = synthesize(args.out, args.preset, seed=args.seed, frames=args.frames,
-                     models_dir=args.models, overwrite=args.overwrite)
+    from hmapjax.data.presets import with_frames
+
+    preset = with_frames(args.preset, args.frames, train=args.train_frames,
+                         val=args.val_frames, test=args.test_frames)
+    out = synthesize(args.out, preset, seed=args.seed, models_dir=args.models,
+                     overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0
 
@@ -131,7 +136,7 @@ def build_parser():
                                          "bad files get an error naming the file and key")
     p.add_argument("dataset", help="dataset root (holds models/, camera.json, test/, ...)")
     p.add_argument("--models", default="models", help="models folder inside the root")
-    p.add_argument("--splits", nargs="+", default=["train", "test"])
+    p.add_argument("--splits", nargs="+", default=["train", "val", "test"])
     p.set_defaults(fn=_cmd_check_bop)
     from hmapjax.data.presets import PRESETS
 
@@ -141,6 +146,9 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frames", type=int, default=None,
                    help="frames per scene in each split (default: the preset's)")
+    for split in ("train", "val", "test"):
+        p.add_argument(f"--{split}-frames", type=int, default=None,
+                       help=f"frames per {split} scene (over --frames and the preset)")
     p.add_argument("--models", default=None,
                    help="a BOP models/ folder to use instead of the procedural objects")
     p.add_argument("--overwrite", action="store_true",

@@ -325,15 +325,58 @@ def load_scene(scene_dir, require_gt: bool = True) -> Scene:
 # ----------------------------------------------------------------------------- images
 
 
+VAL_CARVE_EVERY = 10
+"""A BOP folder with a `train` split and no `val` one (real LM / LM-O / YCB-V downloads)
+gets a validation split carved from train: every VAL_CARVE_EVERY-th image of each train
+scene (positions 9, 19, ... of its sorted image ids) is `val`, the others are `train`, so
+the two never share an image and the carve is the same on every machine. Scenes
+(sequences) are not held out whole: LM's train scenes are one per object."""
+
+
+def carved_val(dataset_dir) -> bool:
+    """True when `val` of this folder is carved from `train` (VAL_CARVE_EVERY)."""
+    root = Path(dataset_dir)
+    return not (root / "val").is_dir() and (root / "train").is_dir()
+
+
+def split_note(dataset_dir, split: str) -> str:
+    """What a report should say of where a split's images come from ('' when the split is
+    its own folder)."""
+    if split in ("val", "train") and carved_val(dataset_dir):
+        part = "every" if split == "val" else "all but every"
+        return (f"{split}: {part} {VAL_CARVE_EVERY}th image of each train scene (no val "
+                f"folder in {dataset_dir}; bop.VAL_CARVE_EVERY)")
+    return ""
+
+
+def load_split(dataset_dir, split: str, require_gt: bool = True) -> list[Scene]:
+    """Every scene of a split, in scene-id order, with the images that belong to it: the
+    folder DATASET/SPLIT, or for `val` / `train` of a folder without `val`, the carve of
+    VAL_CARVE_EVERY. Raises BOPFormatError naming the folder when it is absent."""
+    root = Path(dataset_dir)
+    carve = split in ("val", "train") and carved_val(root)
+    folder = "train" if carve else split
+    scenes = []
+    for sid in list_scenes(root / folder):
+        scene = load_scene(scene_path(root, folder, sid), require_gt)
+        if carve:
+            ids = sorted(scene.images)
+            held = {i for k, i in enumerate(ids) if k % VAL_CARVE_EVERY == VAL_CARVE_EVERY - 1}
+            scene.images = {i: scene.images[i] for i in ids if (i in held) == (split == "val")}
+        scenes.append(scene)
+    return scenes
+
+
 def iter_instances(dataset_dir, split: str, obj_id: int, min_visib: float = 0.0,
                    limit: int | None = None):
     """(scene_dir, SceneImage, gt_idx, GTInstance) for every GT instance of obj_id in a
-    split, scene by scene in file order, that has a scene_gt_info entry at least min_visib
-    visible; at most `limit`. Raises BOPFormatError naming the split when there is none."""
+    split (load_split: a `val` may be carved from `train`), scene by scene in file order,
+    that has a scene_gt_info entry at least min_visib visible; at most `limit`. Raises
+    BOPFormatError naming the split when there is none."""
     root, n = Path(dataset_dir), 0
-    for sid in list_scenes(root / split):
-        sdir = scene_path(root, split, sid)
-        for im in load_scene(sdir).images.values():
+    for scene in load_split(root, split):
+        sdir = scene.path
+        for im in scene.images.values():
             for gt_idx, g in enumerate(im.gts):
                 if g.obj_id != obj_id or g.info is None or g.info.visib_fract < min_visib:
                     continue
@@ -342,7 +385,9 @@ def iter_instances(dataset_dir, split: str, obj_id: int, min_visib: float = 0.0,
                 n += 1
                 yield sdir, im, gt_idx, g
     if n == 0:
-        _fail(root / split, f"no instance of object {obj_id} at least {min_visib:.0%} visible")
+        note = split_note(root, split)
+        _fail(root / split, f"no instance of object {obj_id} at least {min_visib:.0%} visible"
+              + (f" ({note})" if note else ""))
 
 
 def _read_image(path: Path, flags: int) -> np.ndarray:

@@ -3,7 +3,7 @@ that the CLI can list them quickly."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -11,7 +11,10 @@ class Preset:
     """What one preset generates. Distances in mm, angles in degrees.
 
     n_objects: library objects used (None: all, or all models given with --models);
-    train_frames / test_frames: frames per scene; distance: camera to look-at point,
+    train_frames / test_frames: frames per scene; val_frames: frames per scene of the
+    `val` split (None: as test_frames), scenes of its own with the test split's statistics,
+    for every choice made while developing (checkpoints, recipes, thresholds), so that
+    `test` is scored once, for the reported tables; distance: camera to look-at point,
     LineMOD's range is about 650-1150 mm; elevation: of the camera above the table
     (LineMOD's views are from 15 to 85 degrees); roll: max in-plane rotation; distractors:
     (min, max) unannotated objects per LM-like frame; spread: std of the look-at point
@@ -28,6 +31,11 @@ class Preset:
     roll: float = 15.0
     distractors: tuple[int, int] = (2, 4)
     spread: float = 40.0
+    val_frames: int | None = None
+
+    @property
+    def n_val(self) -> int:
+        return self.test_frames if self.val_frames is None else self.val_frames
 
 
 PRESETS = {
@@ -51,3 +59,18 @@ def get_preset(name: str) -> Preset:
     if name not in PRESETS:
         raise SynthError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     return PRESETS[name]
+
+
+def with_frames(preset: str | Preset, frames: int | None = None, *, train: int | None = None,
+                val: int | None = None, test: int | None = None) -> Preset:
+    """The preset with its frames per scene replaced: `frames` for every split, then each
+    split's own count where given (None: keep)."""
+    p = get_preset(preset) if isinstance(preset, str) else preset
+    counts = {"train_frames": train, "val_frames": val, "test_frames": test}
+    for key in counts:
+        if counts[key] is None:
+            counts[key] = frames
+    for key, n in counts.items():
+        if n is not None and n < 1:
+            raise SynthError(f"--{key.replace('_', '-')} must be >= 1, got {n}")
+    return replace(p, **{k: v for k, v in counts.items() if v is not None})

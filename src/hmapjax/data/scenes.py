@@ -19,7 +19,9 @@ Presets (data/presets.py):
   on LineMOD).
 - ``-tiny`` versions: few objects and frames, for tests and the demo.
 The train split holds frames like the test split's (the "real" half of the stage-1 training
-crops is cut from it, sec. 3.4).
+crops is cut from it, sec. 3.4). The val split is made like the test split, from scenes
+of its own (other seeds): every development choice is judged on it, and test is scored
+once, for the reported tables.
 
 Interrupted runs: each scene is written into a hidden ``.XXXXXX.partial`` folder and
 renamed when complete, so a reader never sees half a scene; ``hmapjax_synth.json`` records
@@ -52,7 +54,7 @@ from hmapjax.data.bop_write import (
     write_test_targets,
 )
 from hmapjax.data.correspondences import LINEMOD_K
-from hmapjax.data.presets import LMO_SCENE_ID, Preset, SynthError, get_preset
+from hmapjax.data.presets import LMO_SCENE_ID, Preset, SynthError, with_frames
 from hmapjax.data.render import prepare_mesh, render, stack_meshes
 
 MANIFEST = "hmapjax_synth.json"
@@ -235,16 +237,18 @@ def gt_info(mask_all, mask_visib, depth):
 # ----------------------------------------------------------------------------- dataset
 
 
-def _scene_plan(preset: Preset, obj_ids: list[int], frames: int | None):
+def _scene_plan(preset: Preset, obj_ids: list[int]):
     """[(split, scene_id, target index or None, n_frames)] in writing order; LM-like scenes
     are numbered by their target's obj_id, as in LineMOD."""
-    n_train = preset.train_frames if frames is None else frames
-    n_test = preset.test_frames if frames is None else frames
+    n_train, n_test, n_val = preset.train_frames, preset.test_frames, preset.n_val
     plan = [("train", o, i, n_train) for i, o in enumerate(obj_ids)]
-    if preset.kind == "lm":
-        plan += [("test", o, i, n_test) for i, o in enumerate(obj_ids)]
-    else:
-        plan.append(("test", LMO_SCENE_ID, None, n_test))
+    for split, n in (("test", n_test), ("val", n_val)):
+        # val last: the seeds of a scene include its index in the plan, so appending it
+        # left the train and test bytes of every earlier dataset unchanged
+        if preset.kind == "lm":
+            plan += [(split, o, i, n) for i, o in enumerate(obj_ids)]
+        else:
+            plan.append((split, LMO_SCENE_ID, None, n))
     return plan
 
 
@@ -262,7 +266,7 @@ def _check_out_dir(out: Path, manifest: dict, overwrite: bool):
         raise SynthError(f"{out}: folder is not empty and was not made by hmapjax synth; "
                          "pass --overwrite or choose another folder")
     if overwrite and out.exists():
-        for sub in ("train", "test", "models"):
+        for sub in ("train", "val", "test", "models"):
             shutil.rmtree(out / sub, ignore_errors=True)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -275,18 +279,19 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
                models_dir=None, overwrite: bool = False, progress: bool = True) -> Path:
     """Write a complete BOP dataset to `out` and return its path.
 
-    preset: a name of PRESETS or a Preset; frames: overrides the frames per scene of both
+    preset: a name of PRESETS or a Preset; frames: overrides the frames per scene of every
     splits; models_dir: BOP models (models_info.json + obj_XXXXXX.ply) to use instead of the
     procedural library. Deterministic in (preset, seed, frames, models).
     """
     from hmapjax.data.objects import procedural_models
 
-    p = get_preset(preset) if isinstance(preset, str) else preset
     if frames is not None and frames < 1:
         raise SynthError(f"--frames must be >= 1, got {frames}")
+    # frames folded into the preset: one manifest for one dataset, however it was asked for
+    p = with_frames(preset, frames)
     out = Path(out)
     manifest = json.loads(json.dumps({  # as it reads back: tuples become lists
-        "preset": asdict(p), "seed": int(seed), "frames": frames,
+        "preset": asdict(p), "seed": int(seed),
         "models": None if models_dir is None else str(Path(models_dir).resolve())}))
     _check_out_dir(out, manifest, overwrite)
     if models_dir is None:
@@ -305,7 +310,7 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
     meshes = stack_meshes([prepare_mesh(m.vertices, m.faces, m.colors, max_edge=max_edge)
                            for m in model_list])
     frame_fn = partial(_render_frame, meshes)
-    plan = _scene_plan(p, ids, frames)
+    plan = _scene_plan(p, ids)
     targets = []
     bar = tqdm(total=sum(n for *_, n in plan), desc=f"synth {p.name}", unit="frame",
                disable=not progress)

@@ -74,20 +74,21 @@ def check_dataset(root: Path, split: str) -> None:
     root = Path(root)
     if not root.is_dir():
         raise bop.BOPFormatError(f"{root}: dataset folder not found")
-    missing = [p for p in ("models/models_info.json", split) if not (root / p).exists()]
+    missing = [p for p in ("models/models_info.json", split) if not (root / p).exists()
+               and not (p == split and bop.split_note(root, split))]
     if missing:
         raise bop.BOPFormatError(
             f"{root}: not a BOP dataset: missing {', '.join(missing)} (a BOP folder holds "
             f"models/models_info.json, models/obj_XXXXXX.ply, camera.json and one folder "
             f"per split with NNNNNN scene folders)")
-    if not bop.list_scenes(root / split):
+    if not bop.load_split(root, split):
         raise bop.BOPFormatError(f"{root / split}: no scene folders (NNNNNN/) in the split")
 
 
 def _objects_in_split(root: Path, split: str) -> list[int]:
     objs = set()
-    for sid in bop.list_scenes(root / split):
-        for im in bop.load_scene(bop.scene_path(root, split, sid)).images.values():
+    for scene in bop.load_split(root, split):
+        for im in scene.images.values():
             objs.update(g.obj_id for g in im.gts)
     return sorted(objs)
 
@@ -96,9 +97,8 @@ def _check_image_sizes(root: Path, split: str) -> None:
     """Each scene's first image against camera.json's size (when there is a camera.json),
     and its K's principal point against the image: a clear error naming the file."""
     cam = bop.load_camera(root) if (root / "camera.json").exists() else None
-    for sid in bop.list_scenes(root / split):
-        sdir = bop.scene_path(root, split, sid)
-        scene = bop.load_scene(sdir)
+    for scene in bop.load_split(root, split):
+        sdir = scene.path
         if not scene.images:
             continue
         im = next(iter(scene.images.values()))
