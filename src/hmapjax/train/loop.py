@@ -62,7 +62,8 @@ from hmapjax.train.steps import (
 )
 from hmapjax.train.tasks import get_task
 
-__all__ = ["train", "TrainResult", "NonFiniteLossError", "resolve_config", "restore_model"]
+__all__ = ["train", "TrainResult", "NonFiniteLossError", "resolve_config", "restore_model",
+           "make_step_fn", "state_maker"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -186,6 +187,29 @@ def state_maker(task, config, tx):
     return graphdef, make_state
 
 
+def make_step_fn(config, task, tx, lr_fn, graphdef, mesh):
+    """(step_fn, traces): the jitted `state -> (state, metrics)` of one training step, the
+    batch made on device from (config.seed, state.step) and sharded over `mesh`, the
+    state donated; traces() counts how often it was traced (1 when all is well). The loop
+    runs it; benchmarks that time training their own way call it too."""
+    repl = sharding.replicated(mesh)
+    train_step = make_train_step(graphdef, tx, task.loss)
+    traces = 0
+
+    def device_step(state: TrainState):
+        nonlocal traces
+        traces += 1
+        data_key, loss_key = step_keys(config.seed, state.step)
+        batch = sharding.shard_batch(task.batch(config, data_key, state.step), mesh)
+        new_state, metrics = train_step(state, batch, loss_key)
+        metrics["lr"] = lr_fn(state.opt_state)
+        return new_state, metrics
+
+    step_fn = jax.jit(device_step, donate_argnums=0, in_shardings=(repl,),
+                      out_shardings=(repl, repl))
+    return step_fn, lambda: traces
+
+
 def restore_model(workdir, *, best: bool = False, config=None):
     """(model, step) from a run's checkpoint (the latest, or the best by best_metric).
     The config is read from workdir/config.json unless given."""
@@ -253,20 +277,7 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
     if lead:
         _cut_log(log_path, start)
 
-    train_step = make_train_step(graphdef, tx, task.loss)
-    traces = 0
-
-    def device_step(state: TrainState):
-        nonlocal traces
-        traces += 1
-        data_key, loss_key = step_keys(config.seed, state.step)
-        batch = sharding.shard_batch(task.batch(config, data_key, state.step), mesh)
-        new_state, metrics = train_step(state, batch, loss_key)
-        metrics["lr"] = lr_fn(state.opt_state)
-        return new_state, metrics
-
-    step_fn = jax.jit(device_step, donate_argnums=0, in_shardings=(repl,),
-                      out_shardings=(repl, repl))
+    step_fn, count_traces = make_step_fn(config, task, tx, lr_fn, graphdef, mesh)
 
     logs, evals, pending = [], [], []
     last_eval: tuple[int, dict] | None = None
@@ -354,4 +365,4 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
         if log_file is not None:
             log_file.close()
     return TrainResult(state=state, graphdef=graphdef, start_step=start, logs=logs,
-                       evals=evals, best_step=ckpts.best_step(), traces=traces)
+                       evals=evals, best_step=ckpts.best_step(), traces=count_traces())
