@@ -265,3 +265,31 @@ def test_float32_default():
     assert metrics.vocap_auc(jnp.array([0.01, 0.02]), 0.1).dtype == jnp.float32
     fps = metrics.false_projection_selections(jnp.zeros((8, 2)), jnp.ones((8, 2)))
     assert fps.dtype == jnp.float32
+
+
+def test_paired_bootstrap_against_the_normal_approximation():
+    from hmapjax.metrics import paired_bootstrap
+
+    rng = np.random.default_rng(0)
+    a = rng.random(400) < 0.4
+    b = a.copy()
+    flip = rng.choice(400, 60, replace=False)  # b gets 45 of these right that a got wrong
+    b[flip[:45]] = True
+    b[flip[45:]] = False
+    d = b.astype(float) - a.astype(float)
+    r = paired_bootstrap(a, b, n_boot=20000)
+    assert r["n"] == 400 and r["diff_windows"] == int(d.sum())
+    assert r["diff"] == pytest.approx(d.mean())
+    se = d.std() / np.sqrt(d.size)  # the bootstrap's spread of a mean, closed form
+    assert r["lo"] == pytest.approx(d.mean() - 1.96 * se, abs=0.2 * se)
+    assert r["hi"] == pytest.approx(d.mean() + 1.96 * se, abs=0.2 * se)
+    assert not r["within_noise"]
+    same = paired_bootstrap(a, a)
+    assert same["diff"] == 0 and same["lo"] == same["hi"] == 0 and same["within_noise"]
+    # one window more of 25 is noise
+    c = np.zeros(25, bool)
+    c2 = c.copy()
+    c2[0] = True
+    assert paired_bootstrap(c, c2)["within_noise"]
+    with pytest.raises(ValueError, match="same"):
+        paired_bootstrap(a, a[:10])

@@ -2,13 +2,15 @@
 
 Pose errors follow the BOP toolkit (``bop_toolkit_lib/pose_error.py``: ``add``, ``adi``,
 ``proj``); the area under the accuracy-threshold curve follows the YCB-Video toolbox
-(``VOCap`` in ``plot_accuracy_keyframe.m``). Everything is pure ``jax.numpy`` with static
-shapes: any leading batch shape, jit/vmap-safe, dtype-generic. Units are those of the
-inputs (mm for the models and translations here, pixels for projections).
+(``VOCap`` in ``plot_accuracy_keyframe.m``). Everything but paired_bootstrap (host-side
+statistics over instances) is pure ``jax.numpy`` with static shapes: any leading batch
+shape, jit/vmap-safe, dtype-generic. Units are those of the inputs (mm for the models and
+translations here, pixels for projections).
 """
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hmapjax.geometry.camera import project, transform
 
@@ -146,3 +148,25 @@ def false_projection_selections(sel_uv, gt_uv, radius=10.0, mask=None):
     valid = _valid(mask, correct.shape)
     wrong = jnp.sum(valid & ~correct).astype(_float(sel_uv).dtype)
     return 100 * wrong / jnp.maximum(jnp.sum(valid), 1).astype(wrong.dtype)
+
+
+def paired_bootstrap(correct_a, correct_b, n_boot: int = 10000, seed: int = 0,
+                     level: float = 0.95) -> dict:
+    """Paired bootstrap of the accuracy difference b - a over the same instances (host
+    numpy; not for jit). correct_a, correct_b (N,) bool: each instance (window) scored by
+    both methods. Resamples the N instances with replacement n_boot times (the pairs kept
+    together, so what both get right or wrong cancels) and returns dict(n, diff (the
+    observed b - a accuracy), diff_windows (count b right minus count a right), lo, hi (the
+    percentile interval at `level`), within_noise (the interval holds 0))."""
+    a = np.asarray(correct_a, bool)
+    b = np.asarray(correct_b, bool)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(f"correct_a {a.shape} and correct_b {b.shape} must be the same "
+                         "non-empty (N,)")
+    d = b.astype(np.float64) - a.astype(np.float64)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, d.size, (n_boot, d.size))
+    means = d[idx].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return {"n": int(d.size), "diff": float(d.mean()), "diff_windows": int(d.sum()),
+            "lo": float(lo), "hi": float(hi), "within_noise": bool(lo <= 0.0 <= hi)}

@@ -29,7 +29,7 @@ from hmapjax import viz
 from hmapjax.data import bop
 from hmapjax.data.bop_write import atomic_write, write_results_csv
 from hmapjax.data.heatmaps import corner_inside
-from hmapjax.metrics import false_projection_selections
+from hmapjax.metrics import false_projection_selections, paired_bootstrap
 from hmapjax.pipeline.backend import METHODS
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
@@ -119,23 +119,41 @@ def markdown_table(rows, ev) -> str:
     return "\n".join(lines)
 
 
-def verdict(rows) -> str:
-    """Which of DeepHMap and DeepHMap++ wins on this data, from the mean rows."""
+def verdict(rows, ev=None) -> str:
+    """Which of DeepHMap and DeepHMap++ wins on this data: the mean rows, and with `ev`
+    the margin in windows with a 95% paired-bootstrap interval over the same windows
+    (metrics.paired_bootstrap), "within noise" when it holds 0."""
     mean = {x["method"]: x for x in rows if x["obj_id"] == "mean"}
     if "deephmap" not in mean or "deephmappp" not in mean:
         return "DeepHMap and DeepHMap++ were not both run."
     a, b = mean["deephmap"], mean["deephmappp"]
     out = []
     for k, name in (("proj2d_5px", "2D projection (5 px)"), ("add_0.1d", "ADD(-S) (0.1 d)")):
-        if b[k] > a[k]:
-            who = "DeepHMap++ wins"
-        elif b[k] < a[k]:
-            who = "DeepHMap wins"
+        text = f"{100 * a[k]:.1f}% DeepHMap vs {100 * b[k]:.1f}% DeepHMap++"
+        if ev is not None:
+            ok = {m: np.concatenate([_correct(ev, o, m, k) for o in ev.objects])
+                  for m in ("deephmap", "deephmappp")}
+            bs = paired_bootstrap(ok["deephmap"], ok["deephmappp"])
+            n, dw = bs["n"], bs["diff_windows"]
+            ci = f"95% CI [{100 * bs['lo']:+.1f}, {100 * bs['hi']:+.1f}] points"
+            if bs["within_noise"]:
+                who = f"within noise ({dw:+d} of {n} windows for DeepHMap++, {ci})"
+            else:
+                winner = "DeepHMap++" if dw > 0 else "DeepHMap"
+                who = f"{winner} wins by {abs(dw)} of {n} windows ({ci})"
         else:
-            who = "a tie"
-        out.append(f"{name}: {who} ({100 * a[k]:.1f}% DeepHMap vs {100 * b[k]:.1f}% "
-                   f"DeepHMap++)")
-    return "; ".join(out) + "."
+            who = ("DeepHMap++ wins" if b[k] > a[k] else "DeepHMap wins" if b[k] < a[k]
+                   else "a tie")
+        out.append(f"{name}: {who}; {text}")
+    return ". ".join(out) + "."
+
+
+def _correct(ev, obj_id, method, key) -> np.ndarray:
+    """(W,) bool: the method's poses of an object's windows that pass `key`'s metric."""
+    p = ev.objects[obj_id].poses[method]
+    if key == "proj2d_5px":
+        return np.asarray(p["proj2d_px"]) < 5.0
+    return np.asarray(p["add_mm"]) < 0.1 * ev.models[obj_id].diameter
 
 
 def write_results(ev, out_dir, timings=None, frames=4) -> dict:
@@ -156,7 +174,7 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
         write_results_csv(out / f"{m}_{name}.csv", rows)
     rows = table_rows(ev)
     md = [f"# {ev.dataset} / {ev.split}: oracle windows (GT boxes), run {ev.run}", "",
-          markdown_table(rows, ev), "", verdict(rows), "",
+          markdown_table(rows, ev), "", verdict(rows, ev), "",
           f"Device: {ev.device}. Stages: "
           + "; ".join(f"{k}: {v}" for k, v in ev.sources.items()) + "."]
     if ev.skipped:
@@ -174,7 +192,7 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
         write_text(out / "runtime.md", runtime_table(timings, ev.device))
     summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
                "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
-               "rows": rows, "verdict": verdict(rows), "timings_ms": timings or {}}
+               "rows": rows, "verdict": verdict(rows, ev), "timings_ms": timings or {}}
     write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
