@@ -31,9 +31,9 @@ def test_heatmap_task_trains_evaluates_and_checkpoints(lmo_tiny, tmp_path):
     losses = [x["loss"] for x in lines if "loss" in x]
     assert losses and all(np.isfinite(losses))
     ev = [x["eval"] for x in lines if "eval" in x][-1]
-    assert set(ev) == {"test/peak_err_px", "test/max_pnp_proj2d_5px", "test/max_pnp_add_0.1d",
-                       "test/ransac_proj2d_5px", "test/ransac_add_0.1d"}
-    assert all(0.0 <= ev[k] <= 1.0 for k in ev if k != "test/peak_err_px")
+    assert set(ev) == {"val/peak_err_px", "val/max_pnp_proj2d_5px", "val/max_pnp_add_0.1d",
+                       "val/ransac_proj2d_5px", "val/ransac_add_0.1d"}  # val, never test
+    assert all(0.0 <= ev[k] <= 1.0 for k in ev if k != "val/peak_err_px")
     pools = list(wd.glob("crop_pool_obj3_64px_*.npz"))
     assert len(pools) == 1 and (wd / "checkpoints").is_dir()
 
@@ -64,3 +64,69 @@ def test_heatmap_batches_match_their_pool(lmo_tiny, tmp_path):
     t = corner_heatmaps(b["uv"], task.net.heatmap_size, c.heatmap.sigma)
     perfect = jnp.where(b["keep"][:, None, None, None], t["heatmaps"], 0.0)
     assert float(heatmap_loss(perfect, t["heatmaps"], b["keep"], t["inside"])) == 0.0
+
+
+def test_canvas_loss_against_a_numpy_reference():
+    # the fast recipe's loss: L2 (with the fg weight) between the net's 24 x 24 canvas maps
+    # and Gaussians drawn at the corners' canvas pixels, zero for corners outside the
+    # window or the canvas and for patches off the object; numpy by hand
+    import heatmap
+
+    from hmapjax.train.heatmap_task import HeatmapTask
+
+    c = heatmap.get_config("fast")
+    task = HeatmapTask(c)
+    net = task.net
+    assert (net.canvas, net.output_stride, net.output_size) == (96, 4, 24)
+    rng = np.random.default_rng(0)
+    B = 4
+    offsets = rng.integers(0, net.heatmap_size - net.patch_size + 1, (B, 2)).astype(np.int32)
+    uv = rng.uniform(-10, 70, (B, 8, 2)).astype(np.float32)  # some outside the window
+    keep = np.array([True, True, False, True])
+    pred = rng.normal(0, 0.1, (B, 24, 24, 8)).astype(np.float32)
+
+    class Fake:  # the model: a fixed prediction
+        def __call__(self, patches, offsets, train, scale=None, aux=False):
+            return jnp.asarray(pred), {}
+
+    batch = {"patches": jnp.zeros((B, 32, 32, 3)), "offsets": jnp.asarray(offsets),
+             "uv": jnp.asarray(uv), "keep": jnp.asarray(keep),
+             "sigma": jnp.full((B,), c.heatmap.sigma, jnp.float32)}
+    loss, _ = task.loss(Fake(), batch, None)
+    margin = (96 - 32) // 2
+    want = 0.0
+    grid = np.arange(24, dtype=np.float64)
+    for i in range(B):
+        origin = (offsets[i] - margin)[::-1]  # (u, v) of the canvas's top-left pixel
+        t = np.zeros((24, 24, 8))
+        for k in range(8):
+            in_window = np.all((uv[i, k] >= -0.5) & (uv[i, k] < 63.5))
+            q = (uv[i, k] - origin + 0.5) / 4 - 0.5  # canvas pixels at stride 4
+            if keep[i] and in_window and np.all((q >= -0.5) & (q < 23.5)):
+                gu = np.exp(-((grid - q[0]) ** 2) / (2 * (c.heatmap.sigma / 4) ** 2))
+                gv = np.exp(-((grid - q[1]) ** 2) / (2 * (c.heatmap.sigma / 4) ** 2))
+                t[..., k] = np.outer(gv / gv.max(), gu / gu.max())
+        w = 1.0 + c.heatmap.fg_weight * t
+        want += np.sum(w * (pred[i] - t) ** 2)
+    np.testing.assert_allclose(float(loss), want / B, rtol=1e-4)
+
+
+@pytest.mark.slow  # ~6 min: two short trainings on 2 cores
+def test_fast_recipe_leaves_the_plateau_where_todays_does_not(lmo_tiny, tmp_path):
+    # the same steps of both recipes on the same data: fast's median peak error on val
+    # windows falls below 15 px (off the mean-heatmap plateau), today's stays above
+    import heatmap
+
+    from hmapjax.train import train
+
+    steps = 1200
+    err = {}
+    for arg in ("fast", "demo-s5"):
+        c = heatmap.get_config(arg)
+        c.heatmap.dataset, c.heatmap.synth_preset, c.heatmap.obj_id = str(lmo_tiny), "", 2
+        c.heatmap.pool_size, c.heatmap.eval_windows = 1024, 0
+        c.steps, c.eval_every, c.ckpt_every, c.progress = steps, steps, steps, False
+        res = train(c, tmp_path / arg)
+        err[arg] = res.evals[-1]["eval"]["val/peak_err_px"]
+    print("val median peak error after", steps, "steps:", err)
+    assert err["fast"] < 15.0 < err["demo-s5"]

@@ -2,6 +2,8 @@
 Tolerances: float32; exact equality where the code promises it (identity at zero
 strength, zero loss for a perfect prediction)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +11,7 @@ import optax
 import pytest
 from flax import nnx
 
-from hmapjax.data.heatmaps import corner_heatmaps
+from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, global_max
 from hmapjax.data.patches import patch_target_mask, sample_patches
 from hmapjax.models import (
     AugmentConfig,
@@ -25,6 +27,8 @@ from hmapjax.models import (
     hourglass_config,
     init,
 )
+from hmapjax.models.hourglass import output_uv, window_maps
+from hmapjax.pipeline.stage1 import window_heatmaps
 
 
 def _batch(config, B, seed=0):
@@ -279,3 +283,136 @@ def test_model_is_an_nnx_module(tiny):
     model = nnx.merge(graphdef, state)
     assert isinstance(model, Hourglass) and model.config == config
     assert count_params(model) == count_params(state)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 4])
+def test_coarse_outputs_come_back_to_the_window_at_their_corners(stride):
+    # targets drawn at the net's output pixels (output_uv) and brought back to the window
+    # (window_maps: bicubic upsampling) peak at the corners: exactly at stride 1, within
+    # a pixel at strides 2 and 4 (sigma scaled with the stride)
+    config = dataclasses.replace(hourglass_config("tiny"), output_stride=stride,
+                                 decoder_widths=(16, 16, 8)[: 3 - int(np.log2(stride))])
+    S = config.heatmap_size
+    uv = jnp.asarray(np.random.default_rng(stride).integers(8, S - 8, (4, 8, 2)), jnp.float32)
+    offsets = jnp.zeros((4, 2), jnp.int32)
+    coarse = corner_heatmaps(output_uv(uv, offsets, config), config.output_size,
+                             SIGMA / stride)["heatmaps"]
+    assert coarse.shape == (4, S // stride, S // stride, 8)
+    full = window_maps(coarse, offsets, config)
+    assert full.shape == (4, S, S, 8)
+    peaks, score = global_max(full)
+    err = np.abs(np.asarray(peaks) - np.asarray(uv))
+    assert err.max() <= (0.0 if stride == 1 else 1.0), err.max()
+    np.testing.assert_allclose(score, 1.0, atol=0.02 * stride)  # cubic overshoot
+    # output_uv's half-pixel map by hand: pixel centres at integers in both grids
+    np.testing.assert_allclose(output_uv(jnp.array([[[0.0, 3.0]]]), offsets[:1], config),
+                               [[[(0.5 / stride) - 0.5, (3.5 / stride) - 0.5]]])
+
+
+def test_merge_of_coarse_outputs_is_the_mean_of_their_window_maps():
+    # the merge stays an average of the patches' outputs (the method's occlusion argument):
+    # window_heatmaps of a fake net == the numpy mean of each patch's window map
+    config = dataclasses.replace(hourglass_config("tiny"), output_stride=4,
+                                 decoder_widths=(16,))
+    S, P = config.heatmap_size, config.patch_size
+    rng = np.random.default_rng(0)
+    maps = jnp.asarray(rng.random((16, S // 4, S // 4, 8)), jnp.float32)
+
+    def fake_apply(patches, offsets):
+        return window_maps(maps, offsets, config)
+
+    window = jnp.zeros((S, S, 3), jnp.float32)
+    merged = window_heatmaps(fake_apply, None, window, 16, P, "grid")
+    per_patch = np.asarray(window_maps(maps, jnp.zeros((16, 2), jnp.int32), config))
+    np.testing.assert_allclose(merged, per_patch.mean(0), rtol=1e-5, atol=1e-6)
+
+
+def test_bfloat16_mixed_precision_matches_float32():
+    # the same parameters computed in bfloat16 (convs, dense) against float32: outputs
+    # float32, params float32, relative difference at bfloat16's ~3 significant digits
+    f32 = hourglass_config("tiny")
+    b16 = dataclasses.replace(f32, dtype="bfloat16")
+    g32, s32 = init(f32, jax.random.key(0))
+    g16, s16 = init(b16, jax.random.key(0))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s16))
+    patches, offsets = _batch(f32, 4)
+    # a trained-like net: larger head weights than the near-zero init, so outputs matter
+    s32 = jax.tree.map(lambda x: x * 1.0, s32)
+    out32, _ = apply(g32, s32, patches, offsets)
+    out16, _ = apply(g16, s32, patches, offsets)
+    assert out16.dtype == jnp.float32
+    rel = float(jnp.linalg.norm(out16 - out32) / jnp.linalg.norm(out32))
+    assert 1e-4 < rel < 3e-2, rel  # bfloat16 did compute (not a float32 copy), close
+    with pytest.raises(ValueError, match="dtype"):
+        dataclasses.replace(f32, dtype="float16")
+
+
+def test_patch_relative_canvas_is_placed_at_its_patch():
+    # numpy reference: window pixel (r, c) of patch i reads canvas pixel (r, c) minus the
+    # canvas origin (the patch offset minus the margin), zero where the canvas ends
+    config = dataclasses.replace(hourglass_config("tiny"), canvas=40, output_stride=1,
+                                 decoder_widths=(16, 16))  # 40 / 2^2: a 10 x 10 start
+    S, C, P = config.heatmap_size, config.canvas, config.patch_size
+    rng = np.random.default_rng(1)
+    offsets = np.array([[0, 0], [S - P, S - P], [5, 30], [40, 2]], np.int32)
+    maps = rng.random((4, C, C, 8)).astype(np.float32)
+    got = np.asarray(window_maps(jnp.asarray(maps), jnp.asarray(offsets), config))
+    want = np.zeros((4, S, S, 8), np.float32)
+    margin = (C - P) // 2
+    for i, (r0, c0) in enumerate(offsets - margin):
+        for r in range(S):
+            for c in range(S):
+                if 0 <= r - r0 < C and 0 <= c - c0 < C:
+                    want[i, r, c] = maps[i, r - r0, c - c0]
+    np.testing.assert_array_equal(got, want)
+    # and the targets drawn in canvas coordinates land on the window's corners
+    uv = jnp.asarray(rng.uniform(10, 50, (4, 8, 2)).round(), jnp.float32)
+    t = corner_heatmaps(output_uv(uv, jnp.asarray(offsets), config), C)
+    peaks, _ = global_max(window_maps(t["heatmaps"], jnp.asarray(offsets), config))
+    near = np.all(np.abs(np.asarray(uv) - (offsets[:, None, ::-1] + P / 2)) < C / 2 - 1, -1)
+    np.testing.assert_array_equal(np.asarray(peaks)[near], np.asarray(uv)[near])
+    assert near.sum() > 8 and np.asarray(t["inside"])[near].all()
+
+
+def test_corner_head_and_window_teacher_share_the_decoder():
+    # the auxiliary heads the benchmark's candidates use: the corner head regresses
+    # window px from the patch's code; the window teacher's heatmaps come from the same
+    # dense layer and decoder as the patches' (a gradient of its loss reaches them)
+    config = dataclasses.replace(hourglass_config("tiny"), corner_head=True,
+                                 teacher_widths=(8, 8, 8, 8))
+    model = Hourglass(config, rngs=nnx.Rngs(0))
+    patches, offsets = _batch(config, 3)
+    out, extra = model(patches, offsets, aux=True)
+    assert out.shape == (3, 64, 64, 8) and extra["corners"].shape == (3, 8, 2)
+    assert extra["features"].shape == (3, 256)
+    windows = jax.random.uniform(jax.random.key(3), (2, 64, 64, 3))
+    hm, feat = model.teacher(windows)
+    assert hm.shape == (2, 64, 64, 8) and feat.shape == (2, 256)
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    def teacher_loss(p):
+        return jnp.sum(nnx.merge(graphdef, p, rest).teacher(windows)[0] ** 2)
+
+    g = jax.grad(teacher_loss)(params)
+    assert float(jnp.abs(g["dense"][1]["kernel"].value).sum()) > 0  # shared, trained
+    assert float(jnp.abs(g["head"]["kernel"].value).sum()) > 0
+    assert float(jnp.abs(g["encoder"][0]["conv"]["kernel"].value).sum()) == 0  # not its
+    with pytest.raises(ValueError, match="teacher"):
+        Hourglass(hourglass_config("tiny"), rngs=nnx.Rngs(0)).teacher(windows)
+
+
+def test_corner_loss_against_numpy():
+    from hmapjax.train.heatmap_task import corner_loss
+
+    rng = np.random.default_rng(0)
+    pred = rng.uniform(0, 64, (5, 8, 2)).astype(np.float32)
+    uv = rng.uniform(0, 64, (5, 8, 2)).astype(np.float32)
+    keep = np.array([1, 1, 0, 1, 1], bool)
+    inside = rng.random((5, 8)) > 0.3
+    d = np.abs(pred - uv)
+    huber = np.where(d <= 1.0, 0.5 * d**2, d - 0.5).sum(-1)
+    w = keep[:, None] & inside
+    want = (huber * w).sum() / w.sum() / 64
+    got = corner_loss(jnp.asarray(pred), jnp.asarray(uv), jnp.asarray(keep),
+                      jnp.asarray(inside), 64)
+    np.testing.assert_allclose(float(got), want, rtol=1e-5)

@@ -90,3 +90,31 @@ def test_patch_target_mask():
     frac = jnp.array([0.0, 0.1, MIN_OBJECT_FRACTION, 0.5, 1.0], jnp.float32)
     np.testing.assert_array_equal(patch_target_mask(frac), [False, False, True, True, True])
     np.testing.assert_array_equal(patch_target_mask(frac, 0.05), [False, True, True, True, True])
+
+
+def test_scaled_patches_resample_squares_of_the_window(window_and_mask):
+    # the crop-size curriculum's squares: side P is the plain cut at the same offset;
+    # larger sides resample a linear ramp to the same ramp (antialiased linear filtering
+    # keeps linear functions away from the window's border), and the fraction is the
+    # resampled mask's mean
+    from hmapjax.data.patches import sample_scaled_patches
+
+    window, mask = window_and_mask
+    plain = jax.device_get(sample_scaled_patches(jax.random.key(0), window, mask, 16, P, P))
+    np.testing.assert_array_equal(plain["scale"], 1.0)
+    for (r, c), patch in zip(plain["offsets"].astype(int), plain["patches"], strict=True):
+        np.testing.assert_allclose(patch, window[r:r + P, c:c + P], atol=1e-5)
+    yy, xx = np.mgrid[:S, :S].astype(np.float32)
+    ramp = np.stack([xx, yy, xx + yy], -1)
+    out = jax.device_get(sample_scaled_patches(jax.random.key(1), ramp, mask, 32, P, 32.0,
+                                               32.0))
+    np.testing.assert_allclose(out["scale"], 2.0)
+    for (r, c), patch in zip(out["offsets"].astype(int), out["patches"], strict=True):
+        i = np.arange(2, P - 2)  # pixel i of the patch samples window r + 2 i + 0.5
+        np.testing.assert_allclose(patch[2:-2, 2:-2, 0], np.broadcast_to(c + 2 * i + 0.5,
+                                                                        (P - 4, P - 4)),
+                                   atol=1e-3)
+        assert 0 <= r <= S - 32 and 0 <= c <= S - 32
+    sides = jax.device_get(sample_scaled_patches(jax.random.key(2), window, mask, 256, P,
+                                                 40.0))["scale"] * P
+    assert sides.min() >= P and sides.max() <= 40 and sides.std() > 5  # uniform in [P, 40]

@@ -71,3 +71,45 @@ def patch_target_mask(object_fraction, min_fraction=MIN_OBJECT_FRACTION):
     the others (background, occluders, slivers of the object) get all-zero targets.
     See MIN_OBJECT_FRACTION for the default."""
     return object_fraction >= min_fraction
+
+
+def _scaled_patches(key, window, object_mask, n, size, max_side, min_side):
+    S = window.shape[0]
+    k_s, k_r, k_c = jax.random.split(key, 3)
+    hi = jnp.maximum(max_side, size)
+    lo = jnp.clip(min_side, size, hi)
+    side = jax.random.uniform(k_s, (n,), jnp.float32, lo, hi)
+    side = jnp.minimum(side, S)
+    # integer top-left corners, every fully-inside position: a side of `size` is a plain cut
+    room = jnp.floor(S - side) + 1.0
+    rows = jnp.floor(jax.random.uniform(k_r, (n,)) * room)
+    cols = jnp.floor(jax.random.uniform(k_c, (n,)) * room)
+    offsets = jnp.stack([rows, cols], -1)
+    stack = jnp.concatenate([window.astype(jnp.float32),
+                             object_mask[..., None].astype(jnp.float32)], -1)
+
+    def cut(o, sd):
+        sc = size / sd
+        return jax.image.scale_and_translate(stack, (size, size, stack.shape[-1]), (0, 1),
+                                             jnp.stack([sc, sc]), -o * sc, "linear",
+                                             antialias=True)
+
+    out = jax.vmap(cut)(offsets, side)
+    return dict(patches=out[..., :-1], offsets=offsets, scale=side / size,
+                object_fraction=jnp.mean(out[..., -1], axis=(1, 2)))
+
+
+@partial(jax.jit, static_argnames=("n", "size"))
+def sample_scaled_patches(key, window, object_mask, n, size, max_side, min_side=0.0):
+    """n random squares of the window with sides uniform in [max(size, min_side),
+    max_side], each
+    resampled to size x size (antialiased bilinear): the crop-size curriculum of the
+    stage-1 recipe (train/heatmap_task.py), which shows the net large parts of the window
+    first. A side of `size` gives the plain cut of sample_patches at the same position.
+
+    window (S,S,C), object_mask (S,S) bool; n, size static; max_side, min_side scalars
+    (may be traced).
+    Returns dict: patches (n,size,size,C) float32; offsets (n,2) float32 integer-valued
+    (row, col) of each square's top-left pixel; scale (n,) float32 side / size (>= 1);
+    object_fraction (n,) float32 (the resampled mask's mean)."""
+    return _scaled_patches(key, window, object_mask, n, size, max_side, min_side)

@@ -60,11 +60,16 @@ _NAMED = {
     "none": AugmentConfig(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0),
     "default": AugmentConfig(),
     "strong": AugmentConfig(0.2, 0.5, 0.5, 0.2, 0.04, 1.5, 5),
+    # exposure, contrast, sensor noise and defocus, but no colour change: hue is what tells
+    # where on some objects a patch lies (the donut's icing), and a white-balance shift
+    # moves it (measured on lmo-tiny: experiments/heatmap.py, "Augmentation")
+    "photometric": AugmentConfig(0.1, 0.3, 0.0, 0.0, 0.02, 1.0, 3),
 }
 
 
 def augment_config(name: str) -> AugmentConfig:
-    """"none" (identity), "default" (see AugmentConfig) or "strong" (about twice it)."""
+    """"none" (identity), "default" (see AugmentConfig), "strong" (about twice it) or
+    "photometric" (default's exposure, contrast, noise and blur, no colour change)."""
     try:
         return _NAMED[name]
     except KeyError:

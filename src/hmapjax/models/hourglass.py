@@ -64,6 +64,7 @@ NUM_CORNERS = 8
 GROUP_CHANNELS = 16
 """Channels per GroupNorm group (narrower layers use one group)."""
 NORMS = ("group", "batch", "none")
+DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +86,20 @@ class HourglassConfig:
       square with decoder_widths[0] channels; the head is a 3x3 conv to `channels`.
     norm: "group" (default), "batch" or "none" after every conv but the head.
     coord_channels: feed the patch's window position (module docstring).
+    output_stride: 1, or 2 / 4: the net outputs its maps at 1 / stride of the window's
+      resolution ("Coarse output" in the module docstring); window_maps resizes them.
+    canvas: 0: the output is the window's heatmaps (S x S, window coordinates, the patch
+      position an input); > 0: the output is a canvas x canvas map centred on the patch
+      ("Patch-relative output" in the module docstring), placed into the window by
+      window_maps at the patch's offset.
+    corner_head: an extra linear head on the last bottleneck layer that regresses the 8
+      corners' window coordinates (training only, "Corner head" in the module docstring).
+    teacher_widths: () or the encoder widths of a whole-window teacher ("Window teacher"
+      in the module docstring; training only): its own convs and first dense layer, the
+      patches' decoder and later dense layers shared.
+    dtype: "float32", or "bfloat16" for mixed precision: parameters, norms, the loss and
+      the output stay float32, convs and dense layers compute in bfloat16 (for GPUs and
+      TPUs; XLA:CPU emulates bfloat16 and is slower with it).
     """
 
     patch_size: int = 32
@@ -96,6 +111,11 @@ class HourglassConfig:
     decoder_widths: tuple[int, ...] = (128, 64, 32, 16)
     norm: str = "group"
     coord_channels: bool = True
+    output_stride: int = 1
+    canvas: int = 0
+    corner_head: bool = False
+    teacher_widths: tuple[int, ...] = ()
+    dtype: str = "float32"
 
     def __post_init__(self):
         if self.norm not in NORMS:
@@ -105,6 +125,26 @@ class HourglassConfig:
             if size % (2**n) != 0 or size < 2**n:
                 raise ValueError(f"{name} {size} is not divisible by 2^{n} (one halving or "
                                  f"doubling per stage)")
+        if self.output_stride not in (1, 2, 4):
+            raise ValueError(f"output_stride {self.output_stride} must be 1, 2 or 4")
+        if self.canvas and (self.canvas < self.patch_size
+                            or (self.canvas - self.patch_size) % 2):
+            raise ValueError(f"canvas {self.canvas} must be 0 or >= patch_size "
+                             f"{self.patch_size}, with an even margin (the patch centred)")
+        full = self.canvas or self.heatmap_size
+        side = full // self.output_stride
+        if full % self.output_stride or side % (2 ** len(self.decoder_widths)) \
+                or side < 2 ** len(self.decoder_widths):
+            raise ValueError(f"the output side {full} / output_stride {self.output_stride} "
+                             f"is not divisible by 2^{len(self.decoder_widths)} (one "
+                             f"doubling per decoder stage)")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype {self.dtype!r} is not one of {DTYPES}")
+        if self.teacher_widths and (not self.bottleneck or self.canvas
+                                    or self.heatmap_size % 2 ** len(self.teacher_widths)):
+            raise ValueError("a window teacher needs a dense bottleneck, window-coordinate "
+                             "output (canvas 0) and heatmap_size divisible by "
+                             "2^len(teacher_widths)")
         if not self.encoder_widths or not self.decoder_widths or self.convs_per_stage < 1:
             raise ValueError("need at least one encoder stage, one decoder stage and one "
                              "conv per stage")
@@ -122,9 +162,14 @@ class HourglassConfig:
         return self.patch_size // 2 ** len(self.encoder_widths)
 
     @property
+    def output_size(self) -> int:
+        """Side of the maps the net outputs ((canvas or heatmap_size) / output_stride)."""
+        return (self.canvas or self.heatmap_size) // self.output_stride
+
+    @property
     def decoder_in(self) -> int:
         """Side of the map the dense bottleneck reshapes to."""
-        return self.heatmap_size // 2 ** len(self.decoder_widths)
+        return self.output_size // 2 ** len(self.decoder_widths)
 
 
 _CONFIGS = {
@@ -148,11 +193,28 @@ _CONFIGS = {
         bottleneck=(256,),
         decoder_widths=(16, 16, 8),
     ),
+    # The CPU recipe's net (session 6): the paper's 32 px patch in a 64 px window, one conv
+    # per encoder stage (16, 32, 32; 32 -> 4x4), a 256-unit bottleneck, a patch-relative
+    # 96 px canvas (+-48 px around the patch centre) at a quarter of the window's
+    # resolution (24 x 24, one decoder stage from 12 x 12), upsampled and placed at the
+    # merge. Why the patch is half the window's side (not the paper's quarter), the output
+    # coarse and patch-relative: experiments/heatmap.py, "fast".
+    "cpu": HourglassConfig(
+        patch_size=32,
+        heatmap_size=64,
+        encoder_widths=(16, 32, 32),
+        convs_per_stage=1,
+        bottleneck=(256,),
+        decoder_widths=(16,),
+        output_stride=4,
+        canvas=96,
+    ),
 }
 
 
 def hourglass_config(name: str) -> HourglassConfig:
-    """The named config: "paper" (GPU scale, 32 -> 128) or "tiny" (CPU, 16 -> 64)."""
+    """The named config: "paper" (GPU scale, 32 -> 128), "tiny" (CPU, 16 -> 64, session
+    5's) or "cpu" (the CPU recipe's: 32 -> 64 at stride 4)."""
     try:
         return _CONFIGS[name]
     except KeyError:
@@ -167,9 +229,9 @@ def _he(scale=2.0):
 class _ConvBlock(nnx.Module):
     """3x3 conv + norm + ReLU."""
 
-    def __init__(self, cin, cout, norm, rngs):
+    def __init__(self, cin, cout, norm, rngs, dtype=jnp.float32):
         self.conv = nnx.Conv(cin, cout, (3, 3), use_bias=norm == "none", kernel_init=_he(),
-                             rngs=rngs)
+                             dtype=dtype, rngs=rngs)
         if norm == "group":
             groups = cout // GROUP_CHANNELS if cout % GROUP_CHANNELS == 0 else 1
             self.norm = nnx.GroupNorm(cout, num_groups=groups, epsilon=1e-5, rngs=rngs)
@@ -180,7 +242,7 @@ class _ConvBlock(nnx.Module):
         self.kind = norm
 
     def __call__(self, x, train):
-        x = self.conv(x)
+        x = self.conv(x).astype(jnp.float32)  # norms in float32 (mixed precision)
         if self.kind == "batch":
             x = self.norm(x, use_running_average=not train)
         elif self.kind == "group":
@@ -188,24 +250,31 @@ class _ConvBlock(nnx.Module):
         return jax.nn.relu(x)
 
 
-def coordinate_channels(offsets, patch_size, window_size):
-    """(B,2) int (row, col) top-left offsets -> (B,P,P,2) float32: each patch pixel's
-    window (row, col), pixel centres at integers, mapped linearly so that window pixel 0
-    is -1 and pixel S - 1 is +1."""
+def coordinate_channels(offsets, patch_size, window_size, scale=None):
+    """(B,2) (row, col) top-left offsets -> (B,P,P,2) float32: each patch pixel's window
+    (row, col), pixel centres at integers, mapped linearly so that window pixel 0 is -1
+    and pixel S - 1 is +1. scale (B,) optional: the patch was resampled from a window
+    square of side scale * P (1: a plain cut; offsets may then be fractional): pixel i's
+    centre sits at offset + (i + 0.5) * scale - 0.5."""
     base = offsets.astype(jnp.float32)  # (B,2)
     grid = jnp.arange(patch_size, dtype=jnp.float32)
-    scale = 2.0 / (window_size - 1)
-    rows = (base[:, 0, None] + grid) * scale - 1.0  # (B,P)
-    cols = (base[:, 1, None] + grid) * scale - 1.0
+    if scale is None:
+        pos = base[:, :, None] + grid  # (B,2,P)
+    else:
+        sc = jnp.asarray(scale, jnp.float32)[:, None, None]
+        pos = base[:, :, None] + (grid + 0.5) * sc - 0.5
+    pos = pos * (2.0 / (window_size - 1)) - 1.0
     B = offsets.shape[0]
-    rr = jnp.broadcast_to(rows[:, :, None], (B, patch_size, patch_size))
-    cc = jnp.broadcast_to(cols[:, None, :], (B, patch_size, patch_size))
+    rr = jnp.broadcast_to(pos[:, 0, :, None], (B, patch_size, patch_size))
+    cc = jnp.broadcast_to(pos[:, 1, None, :], (B, patch_size, patch_size))
     return jnp.stack([rr, cc], axis=-1)
 
 
-def _patch_centre(offsets, patch_size, window_size):
+def _patch_centre(offsets, patch_size, window_size, scale=None):
     """(B,2) normalised window (row, col) of the patch centre, same map as the channels."""
-    centre = offsets.astype(jnp.float32) + (patch_size - 1) / 2.0
+    side = jnp.float32(patch_size) if scale is None else jnp.asarray(scale, jnp.float32) * \
+        patch_size
+    centre = offsets.astype(jnp.float32) + (jnp.reshape(side, (-1, 1)) - 1.0) / 2.0
     return centre * (2.0 / (window_size - 1)) - 1.0
 
 
@@ -217,40 +286,84 @@ def _pool2(x):
     return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
 
 
+def _encode(blocks, x, widths, convs_per_stage, train):
+    i = 0
+    for _ in widths:
+        for _ in range(convs_per_stage):
+            x = blocks[i](x, train)
+            i += 1
+        x = _pool2(x)
+    return x.reshape(x.shape[0], -1)
+
+
 class Hourglass(nnx.Module):
     """The stage-1 heatmap network (module docstring); `config` is a HourglassConfig."""
 
     def __init__(self, config: HourglassConfig, *, rngs: nnx.Rngs):
         self.config = config
         c = config
-        enc = []
-        cin = c.in_channels
-        for w in c.encoder_widths:
-            for _ in range(c.convs_per_stage):
-                enc.append(_ConvBlock(cin, w, c.norm, rngs))
-                cin = w
-        self.encoder = nnx.List(enc)
+        dt = jnp.dtype(c.dtype)
+
+        def convs(cin, widths, per_stage=c.convs_per_stage):
+            out = []
+            for w in widths:
+                for _ in range(per_stage):
+                    out.append(_ConvBlock(cin, w, c.norm, rngs, dt))
+                    cin = w
+            return nnx.List(out), cin
+
+        self.encoder, cin = convs(c.in_channels, c.encoder_widths)
         dense = []
         din = c.encoder_out**2 * cin + (2 if c.coord_channels else 0)
         for h in c.bottleneck:
-            dense.append(nnx.Linear(din, h, kernel_init=_he(), rngs=rngs))
+            dense.append(nnx.Linear(din, h, kernel_init=_he(), dtype=dt, rngs=rngs))
             din = h
+        self.corner = (nnx.Linear(din, 2 * c.channels, kernel_init=_he(0.1), rngs=rngs)
+                       if c.corner_head else None)
         dense.append(nnx.Linear(din, c.decoder_in**2 * c.decoder_widths[0],
-                                kernel_init=_he(), rngs=rngs))
+                                kernel_init=_he(), dtype=dt, rngs=rngs))
         self.dense = nnx.List(dense)
-        dec = []
-        cin = c.decoder_widths[0]
-        for w in c.decoder_widths:
-            dec.append(_ConvBlock(cin, w, c.norm, rngs))
-            cin = w
-        self.decoder = nnx.List(dec)
-        self.head = nnx.Conv(cin, c.channels, (3, 3), kernel_init=_he(0.02), rngs=rngs)
+        self.decoder, cin = convs(c.decoder_widths[0], c.decoder_widths, 1)
+        self.head = nnx.Conv(cin, c.channels, (3, 3), kernel_init=_he(0.02), dtype=dt,
+                             rngs=rngs)
+        if c.teacher_widths:
+            self.teacher_encoder, tin = convs(3, c.teacher_widths)
+            tside = c.heatmap_size // 2 ** len(c.teacher_widths)
+            self.teacher_dense = nnx.Linear(tside**2 * tin, c.bottleneck[0], kernel_init=_he(),
+                                            dtype=dt, rngs=rngs)
+        else:
+            self.teacher_encoder = self.teacher_dense = None
 
-    def __call__(self, patches, offsets, train: bool = False):
-        """patches (B,P,P,3) float32 in [0,1]; offsets (B,2) int32 (row, col) of each
-        patch's top-left pixel in the window; train: BatchNorm uses batch statistics
-        (and updates its running ones) when True, else no effect.
-        -> heatmaps (B,S,S,channels) float32 in window coordinates (linear head)."""
+    def _decode(self, h, start, train, extra):
+        """Dense layers from index `start` on (their input h), then the decoder."""
+        c = self.config
+        B = h.shape[0]
+        x = h
+        for k in range(start, len(self.dense)):
+            if k == len(self.dense) - 1:
+                extra["features"] = x  # what the last dense layer decodes from
+                if self.corner is not None:
+                    # normalised [-1, 1] -> window px, the map of coordinate_channels
+                    norm = self.corner(x.astype(jnp.float32)).reshape(B, c.channels, 2)
+                    extra["corners"] = (norm + 1.0) * (0.5 * (c.heatmap_size - 1))
+            x = jax.nn.relu(self.dense[k](x))
+        x = x.reshape(B, c.decoder_in, c.decoder_in, c.decoder_widths[0])
+        for block in self.decoder:
+            x = block(_upsample2(x), train)
+        return self.head(x).astype(jnp.float32)
+
+    def __call__(self, patches, offsets, train: bool = False, scale=None, aux: bool = False):
+        """patches (B,P,P,3) float32 in [0,1]; offsets (B,2) (row, col) of each patch's
+        top-left pixel in the window (int32; float with `scale`); train: BatchNorm uses
+        batch statistics (and updates its running ones) when True, else no effect;
+        scale (B,) float32, optional: patch i was resampled from a window square of side
+        scale[i] * P (the crop-size curriculum; None: plain cuts, scale 1).
+        -> heatmaps (B,S',S',channels) float32 (linear head): the window's, or the
+        patch's canvas (config.canvas), S' = config.output_size; with aux=True,
+        (heatmaps, extra): extra["features"] (B,H) the input of the last dense layer
+        (the patch's code, which the window teacher supervises) and, with a corner head,
+        extra["corners"] (B,channels,2) its window (u, v) in px.
+        """
         c = self.config
         B = patches.shape[0]
         if patches.shape[1:] != (c.patch_size, c.patch_size, 3):
@@ -260,23 +373,74 @@ class Hourglass(nnx.Module):
             raise ValueError(f"offsets {offsets.shape} should be ({B}, 2)")
         x = patches.astype(jnp.float32)
         if c.coord_channels:
-            coords = coordinate_channels(offsets, c.patch_size, c.heatmap_size)
+            coords = coordinate_channels(offsets, c.patch_size, c.heatmap_size, scale)
             x = jnp.concatenate([x, coords], axis=-1)
-        i = 0
-        for _ in c.encoder_widths:
-            for _ in range(c.convs_per_stage):
-                x = self.encoder[i](x, train)
-                i += 1
-            x = _pool2(x)
-        x = x.reshape(B, -1)
+        x = _encode(self.encoder, x, c.encoder_widths, c.convs_per_stage, train)
         if c.coord_channels:
-            x = jnp.concatenate([x, _patch_centre(offsets, c.patch_size, c.heatmap_size)], -1)
-        for layer in self.dense:
-            x = jax.nn.relu(layer(x))
-        x = x.reshape(B, c.decoder_in, c.decoder_in, c.decoder_widths[0])
-        for block in self.decoder:
-            x = block(_upsample2(x), train)
-        return self.head(x)
+            x = jnp.concatenate([x, _patch_centre(offsets, c.patch_size, c.heatmap_size,
+                                                  scale)], -1)
+        extra = {}
+        out = self._decode(x, 0, train, extra)
+        return (out, extra) if aux else out
+
+    def teacher(self, windows, train: bool = False):
+        """The whole-window teacher (config.teacher_widths; training only): windows
+        (B,S,S,3) -> (heatmaps (B,S',S',channels) from the decoder the patches share,
+        features (B,H) its code at the patches' extra["features"] place)."""
+        c = self.config
+        if self.teacher_encoder is None:
+            raise ValueError("this hourglass has no window teacher (config.teacher_widths)")
+        x = _encode(self.teacher_encoder, windows.astype(jnp.float32), c.teacher_widths,
+                    c.convs_per_stage, train)
+        extra = {}
+        h = jax.nn.relu(self.teacher_dense(x))
+        out = self._decode(h, 1, train, extra)
+        return out, extra["features"]
+
+
+def canvas_origin(offsets, config: HourglassConfig):
+    """(B,2) window (row, col) of the output canvas's top-left pixel (full resolution):
+    the canvas is centred on the patch, so its origin is the patch's offset minus the
+    margin (canvas - P) / 2; the window's own origin (0, 0) without a canvas."""
+    if not config.canvas:
+        return jnp.zeros_like(offsets)
+    return offsets - (config.canvas - config.patch_size) // 2
+
+
+def output_uv(uv, offsets, config: HourglassConfig):
+    """Window pixels (B,...,2) (u, v) of each patch's corners -> pixels of its net output
+    (u', v'): shifted to the patch's canvas (canvas_origin) and scaled by the output stride,
+    pixel centres at integers in both (output pixel j covers stride * j .. stride * (j + 1)
+    - 1, so u' = (u + 0.5) / stride - 0.5)."""
+    uv = jnp.asarray(uv, jnp.float32)
+    origin = canvas_origin(offsets, config).astype(jnp.float32)[:, ::-1]  # (col, row)
+    origin = origin.reshape(origin.shape[:1] + (1,) * (uv.ndim - 2) + (2,))
+    return (uv - origin + 0.5) / config.output_stride - 0.5
+
+
+def window_maps(out, offsets, config: HourglassConfig):
+    """The net's outputs (B,S',S',C) as heatmaps of the window (B,S,S,C): upsampled to full
+    resolution (bicubic, Keys a = -0.5, with output_uv's half-pixel centres: a bilinear
+    surface peaks only at coarse samples, which sit between fine pixels, a +-0.5 px floor
+    on every peak; the cubic one peaks between them), and a patch-relative canvas moved to
+    its patch's place, zeros where it does not reach. Linear in `out`: the mean of these
+    is the merge (data.heatmaps.merge_heatmaps)."""
+    c = config
+    B, C = out.shape[0], out.shape[-1]
+    full = c.canvas or c.heatmap_size
+    x = out.astype(jnp.float32)
+    if c.output_stride > 1:
+        x = jax.image.resize(x, (B, full, full, C), "cubic")
+    if not c.canvas:
+        return x
+    S = c.heatmap_size
+    xp = jnp.pad(x, ((0, 0), (S, S), (S, S), (0, 0)))
+    start = S - canvas_origin(offsets, c).astype(jnp.int32)  # padded index of window px 0
+
+    def place(m, st):
+        return jax.lax.dynamic_slice(m, (st[0], st[1], 0), (S, S, C))
+
+    return jax.vmap(place)(xp, start)
 
 
 @partial(jax.jit, static_argnames=("train",))

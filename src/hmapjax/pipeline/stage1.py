@@ -27,6 +27,7 @@ from flax import nnx
 
 from hmapjax.data.heatmaps import merge_heatmaps
 from hmapjax.data.patches import sample_patches
+from hmapjax.models.hourglass import window_maps
 
 BACKEND_SIZE = 128
 """Window side (px) the back-end works at (the paper's window)."""
@@ -50,7 +51,8 @@ def _patches_at(window, offsets, size):
 
 
 def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: str = "random"):
-    """Merged heatmaps (S,S,8) of one window (S,S,3) from n_patches patches.
+    """Merged heatmaps (S,S,8) of one window (S,S,3) from n_patches patches: the mean of
+    apply's per-patch maps, which must be in window coordinates (models.hourglass.window_maps).
 
     mode "random": uniform positions from `key` (data.patches.sample_patches); "grid":
     grid_offsets (key unused). Jit/vmap-safe with n_patches, patch_size, mode static.
@@ -70,7 +72,8 @@ def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: s
 @partial(jax.jit, static_argnums=(0, 3, 4, 5))
 def _merged_chunk(graphdef, state, images, n_patches, patch_size, mode, key):
     def apply(patches, offsets):
-        return nnx.merge(graphdef, state)(patches, offsets, train=False)
+        model = nnx.merge(graphdef, state)
+        return window_maps(model(patches, offsets, train=False), offsets, model.config)
 
     keys = jax.random.split(key, images.shape[0])
     return jax.vmap(lambda w, k: window_heatmaps(apply, k, w, n_patches, patch_size, mode))(

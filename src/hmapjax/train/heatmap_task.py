@@ -13,41 +13,64 @@ max + PnP / RANSAC pose accuracies (pipeline/evaluate.py).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 from flax import nnx
 
 from hmapjax.data import bop
 from hmapjax.data.crop_pool import build_crop_pool, load_pool, save_pool
 from hmapjax.data.crops import CropConfig
-from hmapjax.data.heatmaps import corner_heatmaps
-from hmapjax.data.patches import patch_target_mask, sample_patches
+from hmapjax.data.heatmaps import corner_heatmaps, corner_inside
+from hmapjax.data.patches import patch_target_mask, sample_patches, sample_scaled_patches
 from hmapjax.models.augment import augment, augment_config
-from hmapjax.models.hourglass import Hourglass, heatmap_loss, hourglass_config
+from hmapjax.models.hourglass import (
+    Hourglass,
+    HourglassConfig,
+    heatmap_loss,
+    hourglass_config,
+    output_uv,
+)
 from hmapjax.pipeline import evaluate as ev
 from hmapjax.pipeline.stage1 import merged_heatmaps
 
 
 def heatmap_defaults() -> ml_collections.ConfigDict:
-    """config.heatmap: model: hourglass_config name; dataset: BOP folder (made with
+    """config.heatmap: model: hourglass_config name; arch: HourglassConfig fields that
+    replace the named config's (e.g. output_stride, corner_head); dataset: BOP folder (made with
     synth_preset / synth_frames (0: the preset's) / synth_seed when missing;
     synth_preset "" = must exist);
     obj_id: the object (stage 1 is object-specific, sec. 3.4); pool_size / pool_seed /
-    synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper);
+    synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper); max_inplane:
+    the rendered crops' in-plane rotation range (deg, data.crops.CropConfig);
     patches_per_window: patches of one window in a batch (batch_size patches per step);
     sigma (px), min_object_fraction: targets; augment: models.augment config name;
+    crop_side / crop_steps: the crop-size curriculum (0: off): each patch is a square of
+    side U[m - crop_spread (m - P), m] resampled to P x P, m falling linearly from
+    crop_side to P over crop_steps
+    steps, then plain cuts; sigma_start / sigma_steps: target sigma falling linearly from
+    sigma_start to sigma (0: off); heatmap_weight: of the heatmap loss; corner_weight: weight of the corner head's smooth-L1
+    loss (needs arch.corner_head); teacher_weight / feature_weight: with a window teacher
+    (arch.teacher_widths), the weight of its own heatmap loss on the whole windows and of
+    the patches' feature distillation (mean squared difference of the patch's code and its
+    window's, the window's held fixed);
     eval_patches / eval_mode / eval_windows / eval_splits: the evaluation's merge and
     oracle windows (eval_windows per split; 0 = all)."""
     return ml_collections.ConfigDict(dict(
-        model="tiny", dataset="runs/data/lm-tiny-30", synth_preset="lm-tiny", synth_frames=30,
+        model="tiny", arch=ml_collections.ConfigDict(), dataset="runs/data/lm-tiny-30",
+        synth_preset="lm-tiny", synth_frames=30,
         synth_seed=0, obj_id=2, pool_size=2048, pool_seed=0, synthetic_fraction=0.5,
+        max_inplane=180.0,
         patches_per_window=8, sigma=4.0, min_object_fraction=0.25, augment="default",
-        fg_weight=0.0,
-        eval_patches=64, eval_mode="grid", eval_windows=40, eval_splits=("test",),
+        fg_weight=0.0, crop_side=0, crop_steps=0, crop_spread=1.0, sigma_start=0.0,
+        sigma_steps=0,
+        heatmap_weight=1.0, corner_weight=0.0, teacher_weight=0.0, feature_weight=0.0,
+        eval_patches=64, eval_mode="grid", eval_windows=40, eval_splits=("val",),
         eval_datasets=("",),
     ))
 
@@ -55,7 +78,12 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
 class HeatmapTask:
     def __init__(self, config):
         self.hc = config.heatmap
-        self.net = hourglass_config(self.hc.model)
+        self.net = stage1_net_config(self.hc)
+        if self.hc.corner_weight and not self.net.corner_head:
+            raise ValueError("config.heatmap.corner_weight needs heatmap.arch.corner_head=True")
+        if self.hc.crop_side and self.net.canvas:
+            raise ValueError("config.heatmap.crop_side (resampled crops) and a patch-relative "
+                             "canvas (heatmap.arch.canvas) do not combine")
         self.pool = None
         self.eval_sets = []
 
@@ -71,11 +99,12 @@ class HeatmapTask:
 
             synthesize(root, hc.synth_preset, seed=hc.synth_seed,
                        frames=hc.synth_frames or None)
-        path = Path(workdir) / f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}.npz"
+        path = Path(workdir) / pool_file(hc, size)
         if path.exists():
             pool = load_pool(path, size)
         else:
-            cfg = CropConfig(size=size, synthetic_fraction=hc.synthetic_fraction)
+            cfg = CropConfig(size=size, synthetic_fraction=hc.synthetic_fraction,
+                             max_inplane=hc.max_inplane)
             pool = build_crop_pool(root, hc.obj_id, hc.pool_size, cfg, seed=hc.pool_seed,
                                    progress=config.progress)
             save_pool(path, pool)
@@ -93,27 +122,71 @@ class HeatmapTask:
 
     # -- device side ----------------------------------------------------------------------
     def batch(self, config, key, step):
-        del step
-        hc, P = self.hc, self.net.patch_size
+        hc, P, S = self.hc, self.net.patch_size, self.net.heatmap_size
         n_win = config.batch_size // hc.patches_per_window
         k_win, k_patch, k_aug = jax.random.split(key, 3)
         idx = jax.random.randint(k_win, (n_win,), 0, self.pool["images"].shape[0])
         images = self.pool["images"][idx].astype(jnp.float32) / 255.0
         images = augment(k_aug, images, augment_config(hc.augment))
-        p = jax.vmap(lambda k, w, m: sample_patches(k, w, m, hc.patches_per_window, P))(
-            jax.random.split(k_patch, n_win), images, self.pool["mask"][idx])
+        keys = jax.random.split(k_patch, n_win)
+        n = hc.patches_per_window
+        if hc.crop_side:
+            m = P + (hc.crop_side - P) * _ramp(step, hc.crop_steps)
+            lo = m - hc.crop_spread * (m - P)
+            p = jax.vmap(lambda k, w, mk: sample_scaled_patches(k, w, mk, n, P, m, lo))(
+                keys, images, self.pool["mask"][idx])
+        else:
+            p = jax.vmap(lambda k, w, mk: sample_patches(k, w, mk, n, P))(
+                keys, images, self.pool["mask"][idx])
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in p.items()}
-        uv = jnp.repeat(self.pool["uv"][idx], hc.patches_per_window, axis=0)
-        return {"patches": flat["patches"], "offsets": flat["offsets"], "uv": uv,
-                "keep": patch_target_mask(flat["object_fraction"], hc.min_object_fraction)}
+        uv = jnp.repeat(self.pool["uv"][idx], n, axis=0)
+        B = uv.shape[0]
+        sigma = hc.sigma
+        if hc.sigma_start:
+            sigma = hc.sigma + (hc.sigma_start - hc.sigma) * _ramp(step, hc.sigma_steps)
+        out = {"patches": flat["patches"], "offsets": flat["offsets"], "uv": uv,
+               "keep": patch_target_mask(flat["object_fraction"], hc.min_object_fraction),
+               "sigma": jnp.broadcast_to(jnp.float32(sigma), (B,))}
+        if hc.crop_side:
+            out["scale"] = flat["scale"]
+        if self.net.teacher_widths:  # the whole windows, for the teacher (own batch axis)
+            out["windows"] = images
+            out["windows_uv"] = self.pool["uv"][idx]
+        return out
 
     def loss(self, model, batch, key):
         del key
-        t = corner_heatmaps(batch["uv"], self.net.heatmap_size, self.hc.sigma)
-        pred = model(batch["patches"], batch["offsets"], train=True)
-        loss = heatmap_loss(pred, t["heatmaps"], batch["keep"], t["inside"],
-                            self.hc.fg_weight)
-        return loss, {"object_patches": jnp.mean(batch["keep"].astype(jnp.float32))}
+        net, hc = self.net, self.hc
+        # targets at the net's output pixels: its canvas (if any) and resolution
+        uv = output_uv(batch["uv"], batch["offsets"], net)
+        t = corner_heatmaps(uv, net.output_size, batch["sigma"][0] / net.output_stride)
+        inside = t["inside"] & corner_inside(batch["uv"], net.heatmap_size)
+        pred, extra = model(batch["patches"], batch["offsets"], train=True,
+                            scale=batch.get("scale"), aux=True)
+        hm = heatmap_loss(pred, t["heatmaps"], batch["keep"], inside, hc.fg_weight)
+        metrics = {"object_patches": jnp.mean(batch["keep"].astype(jnp.float32)),
+                   "heatmap_loss": hm}
+        loss = hc.heatmap_weight * hm
+        if net.teacher_widths:
+            ones = jnp.ones(batch["windows"].shape[:1], bool)
+            zero = jnp.zeros(batch["windows"].shape[:1] + (2,), jnp.int32)
+            tw = corner_heatmaps(output_uv(batch["windows_uv"], zero, net), net.output_size,
+                                 batch["sigma"][0] / net.output_stride)
+            pred_w, feat_w = model.teacher(batch["windows"], train=True)
+            lw = heatmap_loss(pred_w, tw["heatmaps"], ones, tw["inside"], hc.fg_weight)
+            per_window = pred.shape[0] // feat_w.shape[0]
+            target = jax.lax.stop_gradient(jnp.repeat(feat_w, per_window, axis=0))
+            sq = jnp.mean((extra["features"] - target) ** 2, axis=-1)
+            keep = batch["keep"].astype(jnp.float32)
+            lf = jnp.sum(keep * sq) / jnp.maximum(jnp.sum(keep), 1.0)
+            metrics.update(teacher_loss=lw, feature_loss=lf)
+            loss = loss + hc.teacher_weight * lw + hc.feature_weight * lf
+        if hc.corner_weight:
+            c = corner_loss(extra["corners"], batch["uv"], batch["keep"], inside,
+                            net.heatmap_size)
+            metrics["corner_loss"] = c
+            loss = loss + hc.corner_weight * c
+        return loss, metrics
 
     def evaluate(self, model, config):
         graphdef, state = nnx.split(model)
@@ -124,6 +197,41 @@ class HeatmapTask:
                                  self.net.patch_size, self.hc.eval_mode)
             out.update(score_windows(hm, win, self.model_info, self.net.heatmap_size, name))
         return out
+
+
+def pool_file(hc, size: int) -> str:
+    """The crop pool's cache file name: every setting the pool depends on."""
+    return (f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}_syn{hc.synthetic_fraction:g}"
+            f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}.npz")
+
+
+def stage1_net_config(hc) -> HourglassConfig:
+    """The HourglassConfig of a stage-1 config (config.heatmap): the named one with
+    heatmap.arch's fields replaced (tuples from JSON lists)."""
+    over = {k: tuple(v) if isinstance(v, list | tuple) else v
+            for k, v in dict(hc.get("arch", {}) or {}).items()}
+    base = hourglass_config(hc.model)
+    unknown = sorted(set(over) - {f.name for f in dataclasses.fields(base)})
+    if unknown:
+        raise ValueError(f"config.heatmap.arch: unknown HourglassConfig fields {unknown}")
+    return dataclasses.replace(base, **over)
+
+
+def _ramp(step, steps):
+    """1 at step 0 falling linearly to 0 at `steps` (0 after; 0 steps: always 0)."""
+    if not steps:
+        return jnp.float32(0.0)
+    return jnp.clip(1.0 - step.astype(jnp.float32) / steps, 0.0, 1.0)
+
+
+def corner_loss(pred_uv, uv, keep, inside, size):
+    """The corner head's loss: the Huber loss (delta 1 px) of the regressed window
+    coordinates pred_uv (B,8,2) against the GT corners uv, summed over u and v, averaged
+    over the kept patches' corners inside the window, divided by the window side `size`
+    (so it reads in window sides, whatever S). -> scalar float32."""
+    w = (keep[:, None] & inside).astype(jnp.float32)
+    d = optax.huber_loss(pred_uv, uv.astype(jnp.float32), delta=1.0).sum(-1)
+    return jnp.sum(w * d) / jnp.maximum(jnp.sum(w), 1.0) / size
 
 
 def score_windows(heatmaps, win, model, size, prefix=""):
