@@ -11,8 +11,8 @@ stage 1 trains in the benchmark's own loop (the train loop's jitted step,
 train.loop.make_step_fn, compiled before the clock starts) until the largest budget of
 training seconds or its last step; the clock stops while it evaluates. A recipe marked
 scaled (`fast`) is trained once per budget with its cosine schedule fitted to it (steps =
-budget x its steps/s, measured on 30 steps first), so each budget's number is a finished
-schedule; `today` runs its own 1700 steps, as the demo did. Every
+budget x its steps/s, measured on 200 steps first), so each budget's number is a
+finished schedule (the measured rate ran 5-8% under the run's, so it ends a little early); `today` runs its own 1700 steps, as the demo did. Every
 --eval-every seconds, and at each budget, the task's evaluation runs on the **val** split's
 oracle windows (never test): the median peak error (window px) and the max + PnP and
 RANSAC 2-D 5 px accuracies. Printed, and written to OUT/table.md, OUT/results.json and
@@ -59,7 +59,6 @@ RECIPES = {
     "today": ("demo-s5", {}, False),
     "fast": ("fast", {}, True),
     # candidates tried on the way (session 6; README, "Stage 1"), today's net first
-    "noaug": ("demo-s5", NOAUG, False),
     "corner": ("demo-s5", {"heatmap.arch.corner_head": True, "heatmap.corner_weight": 300.0},
                False),
     "crops": ("demo-s5", {"heatmap.crop_side": 64, "heatmap.crop_steps": 1200}, False),
@@ -96,7 +95,6 @@ RECIPES = {
     "p32-s4-roll45": ("demo-s5", {**P32S4, "heatmap.max_inplane": 45.0}, False),
     "p32-s4-relative": ("demo-s5", {**P32S4, "heatmap.arch.canvas": 96}, False),
     "p32-s4-fg30": ("demo-s5", {**P32S4, "heatmap.fg_weight": 30.0}, False),
-    "fast-photometric": ("fast", {"heatmap.augment": "photometric"}, True),
     # the device script's (benchmarks/device/parts.py): the paper-size net, and a toy
     "paper-fast": ("paper-fast", {}, True),
     "smoke": ("fast", {"heatmap.pool_size": 64, "heatmap.eval_patches": 4}, True),
@@ -178,10 +176,16 @@ def _compiled(config, task):
     return graphdef, state, step_fn, time.perf_counter() - t0
 
 
-def _steps_per_s(step_fn, state, n=30):
-    """The compiled step's rate (steps/s) over n steps after one warm-up (a throwaway
-    state: the scaled recipe's real run starts afresh)."""
-    state, _ = step_fn(state)
+CHUNK = 10
+"""Steps dispatched between two looks at the clock: as the train loop, the host does not
+wait for each step (blocking every step cost ~20% of the throughput here)."""
+
+
+def _steps_per_s(step_fn, state, n=200, warmup=20):
+    """The compiled step's rate (steps/s) as _train runs it (chunks of CHUNK steps) over n
+    steps after `warmup` (a throwaway state: the scaled recipe's real run starts afresh)."""
+    for _ in range(warmup):
+        state, _ = step_fn(state)
     jax.block_until_ready(state.step)
     t0 = time.perf_counter()
     for _ in range(n):
@@ -215,11 +219,12 @@ def _train(name, config, task, budgets, eval_every_s, log):
     for mark in marks:
         while clock < mark and step < config.steps:
             t = time.perf_counter()
-            state, metrics = step_fn(state)
+            for _ in range(min(CHUNK, config.steps - step)):
+                state, metrics = step_fn(state)
+                pending.append(metrics)
+                step += 1
             jax.block_until_ready(state.step)
-            pending.append(metrics)
             clock += time.perf_counter() - t
-            step += 1
         curve.append(evaluate(step, clock))
         if step >= config.steps:
             break
@@ -233,16 +238,18 @@ def _at(curve, budget):
     return next((c for c in curve if c["train_s"] >= budget - 1e-6), curve[-1])
 
 
-def run_recipe(name, dataset: Path, workdir: Path, budgets, eval_every_s, log=print):
+def run_recipe(name, dataset: Path, workdir: Path, budgets, eval_every_s, log=print,
+               calibration_steps: int = 200):
     """Train one recipe on one dataset (RECIPES: once for max(budgets) seconds, or, for a
-    scaled recipe, once per budget with its schedule fitted to it); -> dict."""
+    scaled recipe, once per budget with its schedule fitted to it, its rate measured over
+    calibration_steps); -> dict."""
     arg, overrides, scaled = RECIPES[name]
     config = _config(arg, overrides, dataset)
     task = _prepare(config, dataset, workdir)
     runs = {}
     if scaled:
         _, state, step_fn, _ = _compiled(config, task)
-        rate = _steps_per_s(step_fn, state)
+        rate = _steps_per_s(step_fn, state, n=calibration_steps)
         for b in sorted(budgets):
             c = config.copy_and_resolve_references()
             c.steps = max(int(rate * b), c.optimizer.warmup_steps + 1)

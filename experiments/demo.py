@@ -1,25 +1,27 @@
 """`make demo`: the whole DeepHMap++ pipeline from nothing, on synthetic data, on a CPU.
 
-    python experiments/demo.py [--out runs/demo] [--frames 30] [--quick]
+    python experiments/demo.py [--out runs/demo] [--quick]
 
 1. generates the `lmo-tiny` preset (LM-O-like occluded scenes, 5 objects; synthetic, not
-   LineMOD) with --frames frames per scene into OUT/lmo-tiny;
-2. trains stage 1 for object 2 (experiments/heatmap.py:demo) in OUT/stage1/obj_000002;
+   LineMOD) with DEMO_FRAMES frames per scene (a test split large enough that one window
+   is under a point, a val split for every choice) into OUT/lmo-tiny;
+2. trains stage 1 for object 2 (experiments/heatmap.py:demo, the `fast` CPU recipe),
+   scored on the val split, in OUT/stage1/obj_000002;
 3. caches its merged heatmaps of the train split's oracle windows and of its crop pool
    (pipeline/grouping_data.py) and trains the PG on them (experiments/pg.py:demo) in
-   OUT/grouping;
+   OUT/grouping, scored on the val split's oracle windows (a second cache);
 4. trains CorrNet and CorrNet w/o CC on synthetic correspondence sets
    (experiments/corrnet.py:cc-small / nocc-small) in OUT/corrnet and OUT/corrnet_nocc;
-5. evaluates every method on the test split's oracle windows (`hmapjax eval`) into
-   OUT/eval/lmo-tiny-test/ and prints the table: DeepHMap (max + RANSAC) against
-   DeepHMap++ (PG + CorrNet), whichever wins; then each learned stage scored on its own
-   held-out data (stages.md: stage 1's peak error, the PG's FPS against max, CorrNet
-   against RANSAC on synthetic pools), which says what each stage learned even when the
-   short stage 1 leaves every pose failing.
+5. evaluates every method on the test split's oracle windows (`hmapjax eval`; test is
+   touched here only) into OUT/eval/lmo-tiny-test/ and prints the table and the verdict:
+   DeepHMap (max + RANSAC) against DeepHMap++ (PG + CorrNet), the margin in windows with a
+   95% paired-bootstrap interval; then each learned stage scored on held-out data
+   (stages.md: stage 1 and the PG on val windows, CorrNet against RANSAC on synthetic
+   pools).
 
 Finished stages are reused (a stage whose last checkpoint exists is not retrained; a
-killed one resumes). --quick runs each stage's `test` config (a few steps): what the
-tests use to check the whole chain in seconds; its numbers mean nothing.
+killed one resumes). --quick runs each stage's `test` config (a few steps) on a few
+frames: what the tests use to check the whole chain in seconds; its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -32,6 +34,20 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 OBJ_ID = 2
+DEMO_FRAMES = {"train": 10, "val": 60, "test": 180}
+"""Frames per scene of the demo's lmo-tiny: 180 test frames hold ~150 oracle windows of
+object 2 (one window < 1 point), 60 val frames ~50 (the benchmark's and the recipe's
+choices: benchmarks/bench_stage1_learning.py uses the same data), 10 train frames per
+object (the cut half of the crop pool; the rendered half covers the views). A frame
+takes ~0.6 s to render on 2 cores, so these 290 frames are ~3 of the demo's 15 minutes."""
+QUICK_FRAMES = {"train": 3, "val": 2, "test": 3}
+
+
+def demo_preset(quick: bool = False):
+    """The demo's lmo-tiny preset (frames per split of DEMO_FRAMES or QUICK_FRAMES)."""
+    from hmapjax.data.presets import with_frames
+
+    return with_frames("lmo-tiny", **(QUICK_FRAMES if quick else DEMO_FRAMES))
 
 
 def _config(spec, overrides):
@@ -77,8 +93,9 @@ def _last_eval(workdir: Path) -> dict:
 
 
 def stage_table(out: Path, stage1: Path) -> str:
-    """Each learned stage scored on its own held-out data, from the runs' last evaluations:
-    what the stages learned even when stage 1 is too weak for any pose to pass."""
+    """Each learned stage scored on held-out data, from the runs' last evaluations: stage
+    1 and the PG on the val split's oracle windows (windows like the test ones), CorrNet
+    on synthetic pools."""
     s1, pg, cc, free = (_last_eval(w) for w in (stage1, out / "grouping", out / "corrnet",
                                                   out / "corrnet_nocc"))
 
@@ -88,10 +105,11 @@ def stage_table(out: Path, stage1: Path) -> str:
     pct = "{:.1%}"
     rows = [
         "| stage | held-out data | learned | baseline |", "|---|---|---|---|",
-        f"| 1: heatmaps | test oracle windows | median peak error "
-        f"{val(s1, 'test/peak_err_px', '{:.1f} px')} | chance ~30 px |",
-        f"| 2: PG | cached stage-1 heatmaps | FPS {val(pg, 'fps_pg', '{:.1f}')} / 100 ch. "
-        f"| max: {val(pg, 'fps_max', '{:.1f}')} |",
+        f"| 1: heatmaps | val oracle windows | median peak error "
+        f"{val(s1, 'val/peak_err_px', '{:.1f} px')}; max + PnP 2-D 5 px "
+        f"{val(s1, 'val/max_pnp_proj2d_5px', pct)} | chance ~30 px |",
+        f"| 2: PG | val oracle windows (stage-1 heatmaps) | FPS "
+        f"{val(pg, 'fps_pg', '{:.1f}')} / 100 ch. | max: {val(pg, 'fps_max', '{:.1f}')} |",
         f"| 3: CorrNet | synthetic pools (CC) | 2-D 5 px "
         f"{val(cc, 'corrnet_proj2d_5px', pct)} | RANSAC {val(cc, 'ransac_proj2d_5px', pct)} |",
         f"| 3: CorrNet w/o CC | synthetic pools (free 3-D points) | 2-D 5 px "
@@ -101,12 +119,11 @@ def stage_table(out: Path, stage1: Path) -> str:
     return "\n".join(rows)
 
 
-def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
-        stage1_steps=None) -> dict:
+def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) -> dict:
     """Every step of the module docstring; returns the evaluation summary. dataset: an
-    existing lmo-tiny-like BOP folder to use instead of generating OUT/lmo-tiny.
-    stage1_steps: stage 1's steps instead of heatmap.py:demo's (a new OUT then: a finished
-    run's schedule length is part of its config)."""
+    existing lmo-tiny-like BOP folder (with train, val and test) to use instead of
+    generating OUT/lmo-tiny. stage1_steps: stage 1's steps instead of heatmap.py:demo's
+    (a new OUT then: a finished run's schedule length is part of its config)."""
     from hmapjax.data.bop import load_models_info
     from hmapjax.data.heatmap_cache import read_manifest
     from hmapjax.data.scenes import synthesize
@@ -115,44 +132,55 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
 
     out = Path(out)
     t_all = time.perf_counter()
+    times = {}
     if dataset is None:
         data = out / "lmo-tiny"
-        log(f"[1/5] synthetic lmo-tiny ({frames} frames per scene) -> {data}")
-        synthesize(data, "lmo-tiny", seed=0, frames=frames)
+        preset = demo_preset(quick)
+        log(f"[1/5] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
+            f"{preset.test_frames} test frames per scene) -> {data}")
+        synthesize(data, preset, seed=0)
     else:
         data = Path(dataset)
         log(f"[1/5] dataset {data}")
+    times["data"] = time.perf_counter() - t_all
     info = load_models_info(data / "models" / "models_info.json")[OBJ_ID]
     box = [f"--config.corrnet.mins={tuple(float(x) for x in info.mins)}",
            f"--config.corrnet.sizes={tuple(float(x) for x in info.sizes)}"]
 
     s1 = out / "stage1" / f"obj_{OBJ_ID:06d}"
-    log(f"[2/5] stage 1 (heatmaps) of object {OBJ_ID}")
+    log(f"[2/5] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
+    t = time.perf_counter()
     _train("heatmap.py:test" if quick else "heatmap.py:demo",
-           [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=lmo-tiny",
-            f"--config.heatmap.synth_frames={frames}", f"--config.heatmap.obj_id={OBJ_ID}",
-            "--config.heatmap.eval_datasets=('',)"]
+           [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
+            f"--config.heatmap.obj_id={OBJ_ID}", "--config.heatmap.eval_splits=('val',)",
+            "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)"]
            # quick: crops cut from the frames only (rendering them compiles the renderer)
            + (["--config.heatmap.synthetic_fraction=0.0"] if quick else [])
            + ([f"--config.steps={stage1_steps}", f"--config.eval_every={stage1_steps}",
                f"--config.ckpt_every={max(1, stage1_steps // 4)}"] if stage1_steps else []),
            s1, log, quick)
+    times["stage 1"] = time.perf_counter() - t
 
     log("[3/5] stage 2 (projection grouping) on stage 1's merged heatmaps")
-    cache = out / "grouping_cache"
+    t = time.perf_counter()
     step = max(int(p.name) for p in (s1 / "checkpoints").iterdir() if p.name.isdigit())
-    try:
-        fresh = read_manifest(cache)["source"]["step"] == step
-    except Exception:  # absent or stale: (re)build
-        fresh = False
-    if not fresh:
-        write_stage1_cache(s1, cache, [(data, "train")], pool=True,
-                           max_windows=16 if quick else 512)
+    caches = {"train": out / "grouping_cache", "val": out / "grouping_cache_val"}
+    for split, cache in caches.items():
+        try:
+            fresh = read_manifest(cache)["source"]["step"] == step
+        except Exception:  # absent or stale: (re)build
+            fresh = False
+        if not fresh:  # train: its oracle windows and the crop pool; val: its windows
+            write_stage1_cache(s1, cache, [(data, split)], pool=split == "train",
+                               max_windows=16 if quick else 512)
     _train("pg.py:test" if quick else "pg.py:demo",
-           ["--config.grouping.source=cache", f"--config.grouping.cache={cache}",
+           ["--config.grouping.source=cache", f"--config.grouping.cache={caches['train']}",
+            f"--config.grouping.eval_cache={caches['val']}",
             "--config.grouping.heatmap_size=128"], out / "grouping", log, quick)
+    times["stage 2"] = time.perf_counter() - t
 
     log("[4/5] stage 3 (CorrNet, with and without correlation constraints)")
+    t = time.perf_counter()
     cn = box if quick else box + CORRNET_DEMO
     _train("corrnet.py:test" if quick else "corrnet.py:cc-small", cn, out / "corrnet", log,
            quick)
@@ -160,7 +188,9 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
            cn + (["--config.corrnet.correlation=False"] if quick else []),
            out / "corrnet_nocc", log, quick)
 
+    times["stage 3"] = time.perf_counter() - t
     log("[5/5] evaluation on the test split (oracle windows)")
+    t = time.perf_counter()
     with warnings.catch_warnings():  # the other objects: the demo trains object 2 only
         warnings.filterwarnings("ignore", ".*have no stage-1 model")
         ev = harness.evaluate(out, data, "test")
@@ -175,21 +205,22 @@ def run(out, frames: int = 30, quick: bool = False, dataset=None, log=print,
     report.write_text(dest / "stages.md", "# Each stage on its own held-out data (synthetic)"
                       "\n\n" + stages + "\n")
     log("Each stage on its own held-out data (synthetic):\n" + stages)
-    log(f"All of it (synthetic data, not LineMOD) in {dest}/; total "
-        f"{time.perf_counter() - t_all:.0f} s")
+    times["evaluation"] = time.perf_counter() - t
+    times["total"] = time.perf_counter() - t_all
+    log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
+    log(f"All of it (synthetic data, not LineMOD) in {dest}/")
+    summary["times_s"] = times
     return summary
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="runs/demo")
-    ap.add_argument("--frames", type=int, default=30, help="frames per scene of lmo-tiny")
     ap.add_argument("--quick", action="store_true", help="the test configs (seconds)")
     ap.add_argument("--stage1-steps", type=int, default=None,
-                    help="stage-1 steps (default heatmap.py:demo's 1700, which stay on the "
-                         "mean-heatmap plateau; ~4000 leave it: ~25 min in all)")
+                    help="stage-1 steps (default: heatmap.py:demo's DEMO_STEPS)")
     args = ap.parse_args(argv)
-    run(args.out, args.frames, args.quick, stage1_steps=args.stage1_steps)
+    run(args.out, args.quick, stage1_steps=args.stage1_steps)
     return 0
 
 

@@ -20,27 +20,54 @@ says the new `steps`: the rest of the curve is then stretched).
 paper: the paper-size hourglass (32 -> 128) on the full `lm` preset's object 2; the widths
 are ours (neither paper gives them); 200k samples as the paper would need a GPU.
 
-demo (`make demo`, experiments/demo.py): `tiny` cut to fit the demo's 15 minutes: 1700
-steps (~7 min on 2 cores with its crop pool) on the lmo-tiny set the demo makes (it
-passes the dataset), Adam at 3e-3 and fg_weight 10 (errors under the Gaussians weigh
-11x), both meant to shorten the plateau on which the net predicts the mean heatmap
-(`tiny`'s first ~2k steps). They did not, in this budget: measured on 2 cores, 28.0 px
-median peak error on the lmo-tiny test windows at 1700 steps, 27.6 px at 2000 (chance is
-~30); continued, the same run leaves the plateau between 2000 and 3000 steps (10.6 px at
-3000, 8.2 px and 24% max + PnP at 5000; README, "Results"). Evaluated once. Also tried
-(session 5, lmo-tiny test windows, median peak error at the last step; two runs at a
-time on the 2 cores): a constant lr of 3e-3 or 5e-3 for 1700 steps (27.8 / 29.5 px), and
-batch 32 for 3400 steps (the same time) with default or no augmentation (29.5 / 23.8
-px at 3400). None left the plateau, so it ends after a number of samples
-(~160k patches in the run that left it), not of steps or of learning-rate integral.
+fast (CPU, session 6; `make demo` runs it as `demo`): the `cpu` hourglass (models/
+hourglass.py: the paper's 32 px patch in a 64 px window, a patch-relative 96 px canvas at
+a quarter of the window's resolution), rendered crops rolled +-45 deg (not +-180),
+photometric augmentation without colour shifts, Adam 3e-3 with 100 warm-up steps and a
+cosine over the run, fg_weight 10, 64 patches a step (8 windows x 8). Measured with
+benchmarks/bench_stage1_learning.py on the val windows of lmo-tiny and lm-tiny object 2
+(README, "Stage 1"; the numbers live there). Each choice, with what it was worth
+(session 6 probes, lmo-tiny val, 300 s of training with two runs at a time on the 2
+cores, so ~150 s of a lone run; median peak error at the end):
+  * the patch is half the window's side, not the paper's quarter: at 64 px windows a
+    16 px patch holds too little of the object to place its corners. Direct corner
+    regression from patches (no decoder, the best a patch's content allows fast) reached
+    15 px from 16 px patches and 3.9 px from 32 px patches in the same 5 minutes, and no
+    16 px recipe left the plateau (rows "today" .. "teacher-noaug": 22-30 px);
+  * coarse maps (stride 4: 16 x 16 from one decoder stage, upsampled bicubically at the
+    merge): 3.5x fewer FLOPs per patch than `tiny` (the decoder's full-resolution stages
+    were 90% of them), ~4x the steps per second; the 32 px / stride 2 net was too slow to
+    leave the plateau in the budget (29.5 px);
+  * patch-relative output (a canvas centred on the patch, placed at its offset at the
+    merge, as a CNN without position input would need): off the plateau in ~half the
+    steps of window coordinates (8.6 px at 1250 steps vs 21 px at 1500), 5.5 vs 6.2 px at
+    the end;
+  * no hue-shifting augmentation: the donut (object 2) tells where a patch lies by its
+    icing's hue, which channel gains and saturation move. Whole-window nets: 6.3 px
+    without augmentation, 10.0 px with the default one; "photometric" (exposure,
+    contrast, noise, blur) costs nothing measurable (5.2 px vs 6.9 with none, at
+    different step counts);
+  * rendered crops rolled +-45 deg (the paper's "discrete viewpoints" plus the real
+    crops' in-plane rotation; test frames roll +-15): off the plateau earlier (14.8 px at
+    1600 steps vs 21 px at 1500), about equal at the end (6.3 vs 6.2 px);
+  * not taken: a corner-regression head (slower: 11 px), a wide-sigma curriculum (7.3
+    px), lr 5e-3 (7.5 px), fg_weight 30 (17 px), lr 1e-3 without fg_weight (stuck).
 
-args: tiny | demo | paper | test (a few steps, for the tests).
+demo-s5: session 5's demo recipe (`tiny`, 1700 steps, Adam 3e-3, fg_weight 10, default
+augmentation), the benchmark's baseline: on its plateau at 1700 steps (28 px).
+
+paper-fast: the fast recipe's choices on the `paper` hourglass (for the accelerator run,
+benchmarks/device/run.sh, which fits its steps to the time it has).
+
+args: tiny | fast | demo | demo-s5 | paper | paper-fast | test (a few steps, for the tests).
 """
+
+import ml_collections
 
 from hmapjax.train.config import choose_arg, default_config
 from hmapjax.train.heatmap_task import heatmap_defaults
 
-ARGS = ("tiny", "demo", "paper", "test")
+ARGS = ("tiny", "fast", "demo", "demo-s5", "paper", "paper-fast", "test")
 
 
 def get_config(arg=None):
@@ -54,15 +81,27 @@ def get_config(arg=None):
     c.optimizer.warmup_steps = 100
     c.optimizer.final_lr_fraction = 0.05
     c.optimizer.clip_norm = 0.0  # Adam is scale-free; NaN steps are skipped by the loop
-    c.best_metric = "test/max_pnp_proj2d_5px"
+    c.best_metric = "val/max_pnp_proj2d_5px"
     c.best_mode = "max"
     if arg == "tiny":
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 12000, 200, 2000, 1000
         c.heatmap.eval_datasets = ("", "runs/data/lmo-tiny-30")
-    elif arg == "demo":
+    elif arg == "demo-s5":  # session 5's demo recipe: the baseline of the benchmark
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 1700, 100, 1700, 850
         c.optimizer.learning_rate = 3e-3
         c.heatmap.fg_weight = 10.0
+    elif arg in ("fast", "demo", "paper-fast"):
+        fast_recipe(c)
+        if arg == "demo":
+            c.steps = DEMO_STEPS
+            c.log_every, c.eval_every, c.ckpt_every = 100, DEMO_STEPS, DEMO_STEPS // 2
+        elif arg == "paper-fast":  # the accelerator run (benchmarks/device): paper scale
+            c.heatmap.model = "paper"
+            # the cpu net's canvas and stride at the paper's size: +-96 px around the
+            # patch, 96 x 96 maps (the paper decoder's four stages from 6 x 6)
+            c.heatmap.arch = ml_collections.ConfigDict(dict(canvas=192, output_stride=2))
+            c.batch_size = 256
+            c.heatmap.patches_per_window = 8
     elif arg == "paper":
         c.heatmap.model = "paper"
         c.heatmap.dataset, c.heatmap.synth_preset = "runs/data/lm", "lm"
@@ -77,6 +116,20 @@ def get_config(arg=None):
         c.heatmap.pool_size, c.heatmap.eval_windows, c.heatmap.eval_patches = 16, 4, 16
         c.progress = False
     return c
+
+
+FAST_STEPS = 5000
+DEMO_STEPS = 4000
+
+
+def fast_recipe(c):
+    """The CPU stage-1 recipe ("fast"; module docstring for what each choice is worth)."""
+    c.heatmap.model = "cpu"
+    c.heatmap.augment = "photometric"
+    c.heatmap.max_inplane = 45.0
+    c.heatmap.fg_weight = 10.0
+    c.optimizer.learning_rate = 3e-3
+    c.steps, c.log_every, c.eval_every, c.ckpt_every = FAST_STEPS, 100, 1000, 1000
 
 
 def sweep():

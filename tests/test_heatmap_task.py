@@ -130,3 +130,13 @@ def test_fast_recipe_leaves_the_plateau_where_todays_does_not(lmo_tiny, tmp_path
         err[arg] = res.evals[-1]["eval"]["val/peak_err_px"]
     print("val median peak error after", steps, "steps:", err)
     assert err["fast"] < 15.0 < err["demo-s5"]
+
+
+def test_curricula_ramp_linearly_to_their_end():
+    # the sigma and crop-size curricula of the benchmark's candidates: linear from their
+    # start at step 0 to the recipe's value at their last step, constant after
+    from hmapjax.train.heatmap_task import _ramp
+
+    got = [float(_ramp(jnp.int32(s), 100)) for s in (0, 25, 100, 500)]
+    np.testing.assert_allclose(got, [1.0, 0.75, 0.0, 0.0])
+    assert float(_ramp(jnp.int32(7), 0)) == 0.0

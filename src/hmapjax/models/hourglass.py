@@ -50,6 +50,22 @@ The choices the papers leave open, and ours:
 * Upsampling: nearest-neighbour 2x then a 3x3 conv, rather than transposed convs: no
   checkerboard artefacts on the smooth Gaussians (Odena et al. 2016), and the FLOP count
   is what is computed (XLA's transposed conv multiplies the inserted zeros).
+* Coarse output (`output_stride` 2 or 4). The decoder stops short of full resolution:
+  its last stages, at 64 x 64 or 128 x 128 with few channels, are most of the FLOPs and
+  run at a fraction of the cores' rate. The targets are drawn at the output's pixels
+  (output_uv, sigma / stride), and window_maps upsamples each output bicubically to the
+  window before the merge (linear, so the merge is still the mean of the patches' maps).
+* Patch-relative output (`canvas` > 0). The output is a canvas x canvas map centred on
+  the patch, i.e. where the corners lie relative to the patch, and window_maps moves it
+  to the patch's offset in the window (zeros where it does not reach) before the merge.
+  This is what a translation-equivariant CNN gives: two patches that see the same part
+  of the object at different places make the same output, shifted; with window
+  coordinates the dense layer must learn that shift for every offset.
+* Corner head, window teacher (`corner_head`, `teacher_widths`): training-only heads of
+  the stage-1 recipe's candidates (train/heatmap_task.py), unused at inference. The
+  corner head regresses the 8 corners' window coordinates from the last bottleneck
+  layer; the teacher is a whole-window encoder whose code goes through the patches'
+  dense layer and decoder, trained on whole windows, its code a target for the patches'.
 """
 
 import dataclasses
