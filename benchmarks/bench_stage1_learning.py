@@ -12,7 +12,8 @@ train.loop.make_step_fn, compiled before the clock starts) until the largest bud
 training seconds or its last step; the clock stops while it evaluates. A recipe marked
 scaled (`fast`) is trained once per budget with its cosine schedule fitted to it (steps =
 budget x its steps/s, measured on 200 steps first), so each budget's number is a
-finished schedule (the measured rate ran 5-8% under the run's, so it ends a little early); `today` runs its own 1700 steps, as the demo did. Every
+finished schedule (the measured rate ran 5-8% under the run's, so it ends a little
+early); `today` runs its own 1700 steps, as the demo did. Every
 --eval-every seconds, and at each budget, the task's evaluation runs on the **val** split's
 oracle windows (never test): the median peak error (window px) and the max + PnP and
 RANSAC 2-D 5 px accuracies. Printed, and written to OUT/table.md, OUT/results.json and
@@ -58,7 +59,7 @@ RECIPES = {
     # the cosine schedule ends with each budget; the others run their own steps once.
     "today": ("demo-s5", {}, False),
     "fast": ("fast", {}, True),
-    # candidates tried on the way (session 6; README, "Stage 1"), today's net first
+    # candidates tried on the way (session 6; docs/results.md, "Stage 1"), today's net first
     "corner": ("demo-s5", {"heatmap.arch.corner_head": True, "heatmap.corner_weight": 300.0},
                False),
     "crops": ("demo-s5", {"heatmap.crop_side": 64, "heatmap.crop_steps": 1200}, False),

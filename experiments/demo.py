@@ -65,7 +65,7 @@ CORRNET_DEMO = ["--config.steps=800", "--config.corrnet.warmup_steps=400",
                 "--config.eval_every=800", "--config.ckpt_every=400"]
 """The small CorrNets at 800 of their 3000 steps (~75 s each on 2 cores): the whole demo
 must fit 15 minutes. Their channel check has only begun to learn by then (2-D 5 px on
-held-out synthetic pools: 49% at 800 steps, 61% at 2400; README, "Stage 3")."""
+held-out synthetic pools: 49% at 800 steps, 61% at 2400; docs/results.md, "Stage 3")."""
 QUICK = ["--config.ckpt_every=6", "--config.eval_every=6"]
 """--quick: each stage's `test` config (6 steps) with one checkpoint and one evaluation."""
 

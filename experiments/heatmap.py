@@ -13,7 +13,7 @@ RANSAC accuracies. Measured (2-core CPU, shared with other jobs): 12k steps in 3
 (~30 min alone); the loss sits on the mean-heatmap plateau for ~2k steps, then the peaks
 form; at 12k steps the lm-tiny test windows have a 4.4 px median peak error and 23% (max
 + PnP) / 33% (RANSAC) 2-D projection accuracy, the occluded lmo-tiny windows 9.5 px and
-0% (README, "Results"). Still improving then; the cosine schedule's length is
+0% (docs/results.md). Still improving then; the cosine schedule's length is
 part of the run's config, so a longer run is a new workdir (or a copy whose config.json
 says the new `steps`: the rest of the curve is then stretched).
 
@@ -26,7 +26,7 @@ a quarter of the window's resolution), rendered crops rolled +-45 deg (not +-180
 photometric augmentation without colour shifts, Adam 3e-3 with 100 warm-up steps and a
 cosine over the run, fg_weight 10, 64 patches a step (8 windows x 8). Measured with
 benchmarks/bench_stage1_learning.py on the val windows of lmo-tiny and lm-tiny object 2
-(README, "Stage 1"; the numbers live there). Each choice, with what it was worth
+(docs/results.md, "Stage 1: the CPU recipe"). Each choice, with what it was worth
 (session 6 probes, lmo-tiny val, 300 s of training with two runs at a time on the 2
 cores, so ~150 s of a lone run; median peak error at the end):
   * the patch is half the window's side, not the paper's quarter: at 64 px windows a
@@ -119,7 +119,11 @@ def get_config(arg=None):
 
 
 FAST_STEPS = 5000
-DEMO_STEPS = 4000
+"""`fast`: ~500 s at the cpu net's ~10 steps/s on 2 cores (the benchmark's 600 s row)."""
+DEMO_STEPS = 2600
+"""`demo`: ~260 s on 2 cores, the benchmark's 300 s budget (its schedule fitted to 300 s
+ran ~2700 steps): what fits `make demo` into 15 minutes beside the data, the PG, both
+CorrNets and the evaluation."""
 
 
 def fast_recipe(c):

@@ -379,21 +379,21 @@ def test_corner_head_and_window_teacher_share_the_decoder():
     # window px from the patch's code; the window teacher's heatmaps come from the same
     # dense layer and decoder as the patches' (a gradient of its loss reaches them)
     config = dataclasses.replace(hourglass_config("tiny"), corner_head=True,
-                                 teacher_widths=(8, 8, 8, 8))
+                                 teacher_widths=(8, 8, 8, 8), output_stride=4)
     model = Hourglass(config, rngs=nnx.Rngs(0))
     patches, offsets = _batch(config, 3)
     out, extra = model(patches, offsets, aux=True)
-    assert out.shape == (3, 64, 64, 8) and extra["corners"].shape == (3, 8, 2)
+    assert out.shape == (3, 16, 16, 8) and extra["corners"].shape == (3, 8, 2)
     assert extra["features"].shape == (3, 256)
     windows = jax.random.uniform(jax.random.key(3), (2, 64, 64, 3))
     hm, feat = model.teacher(windows)
-    assert hm.shape == (2, 64, 64, 8) and feat.shape == (2, 256)
+    assert hm.shape == (2, 16, 16, 8) and feat.shape == (2, 256)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     def teacher_loss(p):
         return jnp.sum(nnx.merge(graphdef, p, rest).teacher(windows)[0] ** 2)
 
-    g = jax.grad(teacher_loss)(params)
+    g = jax.jit(jax.grad(teacher_loss))(params)
     assert float(jnp.abs(g["dense"][1]["kernel"].value).sum()) > 0  # shared, trained
     assert float(jnp.abs(g["head"]["kernel"].value).sum()) > 0
     assert float(jnp.abs(g["encoder"][0]["conv"]["kernel"].value).sum()) == 0  # not its

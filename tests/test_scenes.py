@@ -5,6 +5,7 @@ the written masks and boxes; the mask PNGs' pixel counts against scene_gt_info; 
 PNG against the GT translation; a regenerated scene against the first run's bytes.
 """
 
+import dataclasses
 import hashlib
 
 import cv2
@@ -191,9 +192,9 @@ def test_every_preset_writes_a_val_split_of_its_own(lmo_tiny, lm_tiny):
     assert bop.list_scenes(lmo_tiny / "val") == [scenes.LMO_SCENE_ID]
     val = bop.load_scene(bop.scene_path(lmo_tiny, "val", scenes.LMO_SCENE_ID))
     test = bop.load_scene(bop.scene_path(lmo_tiny, "test", scenes.LMO_SCENE_ID))
-    assert len(val.images) == p.n_val == p.test_frames
+    assert len(val.images) == p.n_val == p.val_frames == 2 < p.test_frames
     # the same statistics (every object in every frame) but other frames: other poses
-    for im_v, im_t in zip(val.images.values(), test.images.values(), strict=True):
+    for im_v, im_t in zip(val.images.values(), test.images.values(), strict=False):
         assert sorted(g.obj_id for g in im_v.gts) == sorted(g.obj_id for g in im_t.gts)
         assert not np.allclose(im_v.gts[0].t, im_t.gts[0].t)
     a = bop.load_image(val.path, 0)
@@ -218,5 +219,6 @@ def test_split_frames_are_set_per_split(tmp_path):
     with pytest.raises(SynthError, match="val-frames"):
         with_frames("lm", val=0)
     # frames given either way write the same manifest (one dataset, one description)
-    assert scenes.synthesize(tmp_path / "a", "lm-tiny", frames=1, progress=False)
-    assert scenes.synthesize(tmp_path / "a", with_frames("lm-tiny", 1), progress=False)
+    one = dataclasses.replace(PRESETS["lm-tiny"], n_objects=1)
+    assert scenes.synthesize(tmp_path / "a", one, frames=1, progress=False)
+    assert scenes.synthesize(tmp_path / "a", with_frames(one, 1), progress=False)

@@ -17,6 +17,7 @@ table 4 (GTX 1080 Ti): heatmaps 80 ms per window of 64 patches (20 ms "in parall
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -133,7 +134,8 @@ def part_stage1(p: Part):
     batches = (8,) if p.smoke else (64, 256, 1024)
     rounds = 2 if p.smoke else 5
     rows = []
-    for dtype in ("float32", "bfloat16"):
+
+    def measure(dtype):  # one dtype: its own closures (one function scope, not a loop's)
         cfg = dataclasses.replace(hourglass_config(name), dtype=dtype)
         graphdef, state = hg_init(cfg, jax.random.key(0))
         flops = count_flops(cfg)
@@ -199,6 +201,9 @@ def part_stage1(p: Part):
         wj = jax.jit(one_window)
         ms = 1e3 * median_s(lambda st=state: wj(st, win), rounds)
         p.put(f"window_ms_{dtype}", ms)
+
+    for dtype in ("float32", "bfloat16"):
+        measure(dtype)
     best = {d: max((r for r in rows if r["dtype"] == d), key=lambda r: r["train_patches_s"],
                    default=None) for d in ("float32", "bfloat16")}
     parts = []
@@ -218,7 +223,6 @@ def part_stage1(p: Part):
 
 def part_backend(p: Part):
     from bench_backend import make_windows
-
     from hmapjax.models import corrnet, grouping
     from hmapjax.pipeline import backend as be
 
@@ -272,7 +276,6 @@ def part_backend(p: Part):
 
 def part_sweep(p: Part):
     from bench_sweep import bench_training, sweep_members
-
     from hmapjax.train.config import load_config
     from hmapjax.train.sweep import member_configs
 
@@ -281,7 +284,7 @@ def part_sweep(p: Part):
         ("PG-1-1024", f"{pg}:PG-1-1024", 10), ("PG-2-2048+D", f"{pg}:PG-2-2048+D", 5)]
     rows = {}
     for label, spec, steps in runs:
-        if p.left() < 30:
+        if p.left() < (10 if p.smoke else 30):
             p.put("stopped", f"budget: {label} not measured")
             break
         base = load_config(spec)
@@ -299,23 +302,26 @@ def part_sweep(p: Part):
 
 def part_train(p: Part):
     from bench_stage1_learning import run_recipe
-
-    from hmapjax.data.presets import with_frames
+    from hmapjax.data.presets import PRESETS, with_frames
     from hmapjax.data.scenes import synthesize
 
     t0 = time.perf_counter()
     root = Path(tempfile.mkdtemp(prefix="hmapjax-device-"))  # data and runs do not come back
     if p.smoke:
         preset = with_frames("lm-tiny", train=2, test=1, val=2)
-    else:  # the lm preset's objects, frames cut to fit the part's budget
-        preset = with_frames("lm", train=20, test=5, val=20)
+    else:  # the lm preset's statistics, objects 1-3 (object 2 and its neighbours' scenes)
+        # and frames cut to fit the part's budget: 3 x 55 frames
+        preset = with_frames(dataclasses.replace(PRESETS["lm"], n_objects=3),
+                             train=30, test=5, val=20)
     data = synthesize(root / preset.name, preset, seed=0, progress=False)
     p.put("synth_s", time.perf_counter() - t0)
     recipe = "smoke" if p.smoke else "paper-fast"
     # room for the crop pool, the compiles, the rate measurement and the evaluations
-    left = p.left() - (30 if p.smoke else 80)
+    left = p.left() - (80 if p.smoke else 110)
     budget = max(5, int(left))
-    res = run_recipe(recipe, data, root / "work", [budget], max(5.0, budget / 6),
+    # evaluations stop the training clock but not the part's: 2 in the smoke run, 5 there
+    res = run_recipe(recipe, data, root / "work", [budget],
+                     float(budget) if p.smoke else max(5.0, budget / 4),
                      log=lambda s: print(s, flush=True),
                      calibration_steps=10 if p.smoke else 100)
     last = res["curve"][-1]

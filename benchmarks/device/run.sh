@@ -2,7 +2,7 @@
 # The prepared accelerator run: paper-size numbers in <= 9 minutes of one GPU.
 #
 #   benchmarks/device/run.sh OUT_DIR               # on the accelerator machine
-#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, ~2 min on a CPU
+#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, ~4 min on a CPU
 #
 # Parts, in order, each under its own time limit (a slow part cannot eat the rest):
 #   1 env      jax, devices, measured bf16 / fp32 matmul peak (the reference of every fraction)
@@ -12,7 +12,7 @@
 #   3 backend  PG-2-2048+D (grid 32) + CorrNet 12x128 + weighted DLT + LM over 1024 windows,
 #              vmapped vs a Python loop, per window vs the paper's 3 + 20 ms
 #   4 sweep    K = 8 PG members in one vmapped program vs one after another
-#   5 train    `lm` preset (object 2) synthesised there, the `paper` stage 1 with the best
+#   5 train    `lm` preset, objects 1-3, synthesised there, the `paper` stage 1 with the best
 #              CPU recipe for the remaining minutes, val peak error and 2-D 5 px
 # Each part writes OUT_DIR/NN_part.json (as soon as a number exists) and one line of
 # OUT_DIR/summary.txt; its log goes to OUT_DIR/NN_part.log. At most 8 files come back
@@ -51,7 +51,7 @@ export PYTHONPATH="$SITE:$REPO/src${PYTHONPATH:+:$PYTHONPATH}"
   || { echo "hmapjax does not import with $PY (missing wheels? make device-wheels)" >&2; exit 3; }
 
 if [[ -n "$SMOKE" ]]; then
-  BUDGETS=(env:15 stage1:40 backend:45 sweep:30 train:60)
+  BUDGETS=(env:15 stage1:40 backend:45 sweep:40 train:130)
 else
   BUDGETS=(env:40 stage1:120 backend:90 sweep:70 train:200)
 fi

@@ -45,9 +45,8 @@ def _cmd_check_bop(args):
 
 
 def _cmd_synth(args):
-    from hmapjax.data.scenes import synthesize
-
     from hmapjax.data.presets import with_frames
+    from hmapjax.data.scenes import synthesize
 
     preset = with_frames(args.preset, args.frames, train=args.train_frames,
                          val=args.val_frames, test=args.test_frames)

@@ -40,13 +40,17 @@ class Preset:
 
 PRESETS = {
     "lm": Preset("lm", "lm", None, train_frames=100, test_frames=100),
-    "lm-tiny": Preset("lm-tiny", "lm", 3, train_frames=3, test_frames=3, distractors=(1, 2)),
+    "lm-tiny": Preset("lm-tiny", "lm", 3, train_frames=3, test_frames=3, distractors=(1, 2),
+                      val_frames=2),
     # Low elevations and a tight pack are what make LM-O occluded: objects stand behind
     # one another along the line of sight.
     "lmo": Preset("lmo", "lmo", 8, train_frames=50, test_frames=200, elevation=(5.0, 35.0),
                   distance=(700.0, 1000.0)),
+    # the tiny presets are the tests' fixtures: few val frames (the demo and the
+    # benchmark set their own with with_frames)
     "lmo-tiny": Preset("lmo-tiny", "lmo", 5, train_frames=1, test_frames=6,
-                       elevation=(5.0, 35.0), distance=(700.0, 1000.0), distractors=(1, 2)),
+                       elevation=(5.0, 35.0), distance=(700.0, 1000.0), distractors=(1, 2),
+                       val_frames=2),
 }
 LMO_SCENE_ID = 2  # Occluded LineMOD is LineMOD's scene 2 (the benchvise sequence)
 

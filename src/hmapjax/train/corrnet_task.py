@@ -43,7 +43,7 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     pool by corner; the offset hands it the cluster. Measured with the demo's small
     CorrNet (800 steps, lmo-tiny object 2's box, held-out synthetic sets; 2-core CPU):
     inlier AUC 0.62 -> 0.87, 2-D 5 px 19% -> 32% (RANSAC 94% on the same pools); on
-    real stage-1 pools (README "Results") max + CorrNet 0% -> 28%. False: the paper's
+    real stage-1 pools (docs/results.md) max + CorrNet 0% -> 28%. False: the paper's
     inputs (the ablation).
 
     channel_check=True (ours too): models.corrnet.ChannelCheck, an MLP over the 8 peaks in

@@ -52,10 +52,10 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
     sigma (px), min_object_fraction: targets; augment: models.augment config name;
     crop_side / crop_steps: the crop-size curriculum (0: off): each patch is a square of
     side U[m - crop_spread (m - P), m] resampled to P x P, m falling linearly from
-    crop_side to P over crop_steps
-    steps, then plain cuts; sigma_start / sigma_steps: target sigma falling linearly from
-    sigma_start to sigma (0: off); heatmap_weight: of the heatmap loss; corner_weight: weight of the corner head's smooth-L1
-    loss (needs arch.corner_head); teacher_weight / feature_weight: with a window teacher
+    crop_side to P over crop_steps steps, then plain cuts; sigma_start / sigma_steps:
+    target sigma falling linearly from sigma_start to sigma (0: off); heatmap_weight: of
+    the heatmap loss; corner_weight: of the corner head's smooth-L1 loss (needs
+    arch.corner_head); teacher_weight / feature_weight: with a window teacher
     (arch.teacher_widths), the weight of its own heatmap loss on the whole windows and of
     the patches' feature distillation (mean squared difference of the patch's code and its
     window's, the window's held fixed);
@@ -122,7 +122,7 @@ class HeatmapTask:
 
     # -- device side ----------------------------------------------------------------------
     def batch(self, config, key, step):
-        hc, P, S = self.hc, self.net.patch_size, self.net.heatmap_size
+        hc, P = self.hc, self.net.patch_size
         n_win = config.batch_size // hc.patches_per_window
         k_win, k_patch, k_aug = jax.random.split(key, 3)
         idx = jax.random.randint(k_win, (n_win,), 0, self.pool["images"].shape[0])
