@@ -307,8 +307,8 @@ def part_train(p: Part):
 
     t0 = time.perf_counter()
     root = Path(tempfile.mkdtemp(prefix="hmapjax-device-"))  # data and runs do not come back
-    if p.smoke:
-        preset = with_frames("lm-tiny", train=2, test=1, val=2)
+    if p.smoke:  # objects 1-2, a frame per split: what makes the data at all
+        preset = with_frames(dataclasses.replace(PRESETS["lm-tiny"], n_objects=2), 1)
     else:  # the lm preset's statistics, objects 1-3 (object 2 and its neighbours' scenes)
         # and frames cut to fit the part's budget: 3 x 55 frames
         preset = with_frames(dataclasses.replace(PRESETS["lm"], n_objects=3),
@@ -317,13 +317,12 @@ def part_train(p: Part):
     p.put("synth_s", time.perf_counter() - t0)
     recipe = "smoke" if p.smoke else "paper-fast"
     # room for the crop pool, the compiles, the rate measurement and the evaluations
-    left = p.left() - (80 if p.smoke else 110)
-    budget = max(5, int(left))
-    # evaluations stop the training clock but not the part's: 2 in the smoke run, 5 there
+    # (they stop the training clock, not the part's): 5 evaluations there; the smoke
+    # recipe runs its own 30 steps, evaluated before and after
+    budget = 30 if p.smoke else max(5, int(p.left() - 110))
     res = run_recipe(recipe, data, root / "work", [budget],
                      float(budget) if p.smoke else max(5.0, budget / 4),
-                     log=lambda s: print(s, flush=True),
-                     calibration_steps=10 if p.smoke else 100)
+                     log=lambda s: print(s, flush=True), calibration_steps=100)
     last = res["curve"][-1]
     p.put("training", {k: v for k, v in res.items() if k != "curve"})
     p.put("curve", res["curve"])

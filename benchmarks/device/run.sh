@@ -2,7 +2,7 @@
 # The prepared accelerator run: paper-size numbers in <= 9 minutes of one GPU.
 #
 #   benchmarks/device/run.sh OUT_DIR               # on the accelerator machine
-#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, ~4 min on a CPU
+#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, < 2 min on a CPU
 #
 # Parts, in order, each under its own time limit (a slow part cannot eat the rest):
 #   1 env      jax, devices, measured bf16 / fp32 matmul peak (the reference of every fraction)
@@ -51,11 +51,11 @@ export PYTHONPATH="$SITE:$REPO/src${PYTHONPATH:+:$PYTHONPATH}"
   || { echo "hmapjax does not import with $PY (missing wheels? make device-wheels)" >&2; exit 3; }
 
 if [[ -n "$SMOKE" ]]; then
-  BUDGETS=(env:15 stage1:40 backend:45 sweep:40 train:130)
+  BUDGETS=(env:15 stage1:35 backend:40 sweep:30 train:75)
 else
   BUDGETS=(env:40 stage1:120 backend:90 sweep:70 train:200)
 fi
-TOTAL_LIMIT=$([[ -n "$SMOKE" ]] && echo 300 || echo 540)
+TOTAL_LIMIT=$([[ -n "$SMOKE" ]] && echo 180 || echo 540)
 i=0
 for spec in "${BUDGETS[@]}"; do
   part="${spec%%:*}"; budget="${spec##*:}"; i=$(( i + 1 ))
