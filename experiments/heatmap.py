@@ -120,10 +120,10 @@ def get_config(arg=None):
 
 FAST_STEPS = 5000
 """`fast`: ~500 s at the cpu net's ~10 steps/s on 2 cores (the benchmark's 600 s row)."""
-DEMO_STEPS = 2600
-"""`demo`: ~260 s on 2 cores, the benchmark's 300 s budget (its schedule fitted to 300 s
-ran ~2700 steps): what fits `make demo` into 15 minutes beside the data, the PG, both
-CorrNets and the evaluation."""
+DEMO_STEPS = 2400
+"""`demo`: ~270 s on 2 cores (the benchmark's lmo-tiny `fast` curve stood at 5.5 px val
+at 2390 steps): what fits `make demo` into 15 minutes beside the data, the PG, both
+CorrNets and the evaluation (2600 steps made a fresh clone's `make demo` 15 min 9 s)."""
 
 
 def fast_recipe(c):
