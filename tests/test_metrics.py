@@ -293,3 +293,32 @@ def test_paired_bootstrap_against_the_normal_approximation():
     assert paired_bootstrap(c, c2)["within_noise"]
     with pytest.raises(ValueError, match="same"):
         paired_bootstrap(a, a[:10])
+
+
+def test_verdict_names_the_winner_by_windows_with_its_interval():
+    from types import SimpleNamespace
+
+    from hmapjax.pipeline.report import verdict
+
+    # 100 windows: DeepHMap right on the first 60 (2-D), DeepHMap++ on the first 30 of
+    # them; ADD equal (both right on the first 10): a 30-window loss and a tie in noise
+    px = {"deephmap": np.where(np.arange(100) < 60, 1.0, 9.0),
+          "deephmappp": np.where(np.arange(100) < 30, 1.0, 9.0)}
+    add = np.where(np.arange(100) < 10, 1.0, 50.0)  # mm; 0.1 d = 10 mm
+    ev = SimpleNamespace(
+        objects={2: SimpleNamespace(poses={m: {"proj2d_px": px[m], "add_mm": add}
+                                           for m in px})},
+        models={2: SimpleNamespace(diameter=100.0)})
+    rows = [{"obj_id": "mean", "method": "deephmap", "proj2d_5px": 0.6, "add_0.1d": 0.1},
+            {"obj_id": "mean", "method": "deephmappp", "proj2d_5px": 0.3, "add_0.1d": 0.1}]
+    text = verdict(rows, ev)
+    two_d, add_part = text.split(". ADD")
+    assert two_d.startswith("2D projection (5 px): DeepHMap wins by 30 of 100 windows "
+                            "(DeepHMap++ - DeepHMap -30.0 points, 95% CI [")
+    lo, hi = (float(x) for x in two_d.split("CI [")[1].split("]")[0].split(", "))
+    se = np.sqrt(0.3 * 0.7 / 100)  # d is -1 on 30 windows, 0 elsewhere: sd sqrt(.3 .7)
+    assert lo == pytest.approx(-30 - 196 * se, abs=1.5) and hi == pytest.approx(
+        -30 + 196 * se, abs=1.5)
+    assert add_part.startswith("(-S) (0.1 d): within noise (+0 of 100 windows")
+    assert "10.0% DeepHMap vs 10.0% DeepHMap++" in add_part
+    assert verdict(rows).startswith("2D projection (5 px): DeepHMap wins; 60.0% DeepHMap")

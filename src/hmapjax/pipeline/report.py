@@ -135,9 +135,10 @@ def verdict(rows, ev=None) -> str:
                   for m in ("deephmap", "deephmappp")}
             bs = paired_bootstrap(ok["deephmap"], ok["deephmappp"])
             n, dw = bs["n"], bs["diff_windows"]
-            ci = f"95% CI [{100 * bs['lo']:+.1f}, {100 * bs['hi']:+.1f}] points"
+            ci = (f"DeepHMap++ - DeepHMap {100 * bs['diff']:+.1f} points, 95% CI "
+                  f"[{100 * bs['lo']:+.1f}, {100 * bs['hi']:+.1f}]")
             if bs["within_noise"]:
-                who = f"within noise ({dw:+d} of {n} windows for DeepHMap++, {ci})"
+                who = f"within noise ({dw:+d} of {n} windows for DeepHMap++; {ci})"
             else:
                 winner = "DeepHMap++" if dw > 0 else "DeepHMap"
                 who = f"{winner} wins by {abs(dw)} of {n} windows ({ci})"
