@@ -98,8 +98,8 @@ RECIPES = {
     "p32-s4-fg30": ("demo-s5", {**P32S4, "heatmap.fg_weight": 30.0}, False),
     # the device script's (benchmarks/device/parts.py): the paper-size net, and a toy
     "paper-fast": ("paper-fast", {}, True),
-    "smoke": ("fast", {"heatmap.pool_size": 64, "heatmap.eval_patches": 4, "steps": 30},
-              False),
+    "smoke": ("fast", {"heatmap.pool_size": 64, "heatmap.eval_patches": 4, "steps": 30,
+                       "optimizer.warmup_steps": 5}, False),
 }
 """The recipes; a default run compares `today` (session 5's demo recipe, the baseline of
 every ratio) and `fast` (the recipe the demo now uses)."""
