@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 PARTS = ("env", "stage1", "backend", "sweep", "train")
 
 
-@pytest.mark.slow  # < 2 min: every part of the device script at toy sizes
+@pytest.mark.slow  # ~2.5 min: every part of the device script at toy sizes
 def test_device_script_cpu_smoke(tmp_path):
     out = tmp_path / "out"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # the script's own

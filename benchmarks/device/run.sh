@@ -2,7 +2,7 @@
 # The prepared accelerator run: paper-size numbers in <= 9 minutes of one GPU.
 #
 #   benchmarks/device/run.sh OUT_DIR               # on the accelerator machine
-#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, < 2 min on a CPU
+#   benchmarks/device/run.sh --cpu-smoke OUT_DIR   # every part at toy sizes, ~2 min 15 s on a 2-core CPU
 #
 # Parts, in order, each under its own time limit (a slow part cannot eat the rest):
 #   1 env      jax, devices, measured bf16 / fp32 matmul peak (the reference of every fraction)
