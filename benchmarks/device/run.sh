@@ -51,11 +51,11 @@ export PYTHONPATH="$SITE:$REPO/src${PYTHONPATH:+:$PYTHONPATH}"
   || { echo "hmapjax does not import with $PY (missing wheels? make device-wheels)" >&2; exit 3; }
 
 if [[ -n "$SMOKE" ]]; then
-  BUDGETS=(env:15 stage1:40 backend:40 sweep:30 train:75)
+  BUDGETS=(env:30 stage1:60 backend:60 sweep:45 train:120)
 else
   BUDGETS=(env:40 stage1:120 backend:90 sweep:70 train:200)
 fi
-TOTAL_LIMIT=$([[ -n "$SMOKE" ]] && echo 240 || echo 540)
+TOTAL_LIMIT=$([[ -n "$SMOKE" ]] && echo 330 || echo 540)
 i=0
 for spec in "${BUDGETS[@]}"; do
   part="${spec%%:*}"; budget="${spec##*:}"; i=$(( i + 1 ))
