@@ -7,6 +7,7 @@ PNG against the GT translation; a regenerated scene against the first run's byte
 
 import dataclasses
 import hashlib
+import json
 
 import cv2
 import numpy as np
@@ -222,3 +223,80 @@ def test_split_frames_are_set_per_split(tmp_path):
     one = dataclasses.replace(PRESETS["lm-tiny"], n_objects=1)
     assert scenes.synthesize(tmp_path / "a", one, frames=1, progress=False)
     assert scenes.synthesize(tmp_path / "a", with_frames(one, 1), progress=False)
+
+
+def _hashes(folder):
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_overwrite_removes_only_what_synth_recorded(lm_tiny, tmp_path, capsys):
+    import shutil
+
+    # a folder synth did not make is refused with or without --overwrite, untouched
+    user = tmp_path / "user"
+    for sub in ("train/000001", "test", "models"):
+        (user / sub).mkdir(parents=True)
+        (user / sub / "mine.txt").write_text("user data")
+    before = _hashes(user)
+    for extra in ([], ["--overwrite"]):
+        assert cli.main(["synth", "--preset", "lm-tiny", "--out", str(user), *extra]) == 2
+        err = capsys.readouterr().err
+        assert "not made by hmapjax synth" in err and "models/mine.txt" in err
+        assert "pass --overwrite" not in err
+        assert _hashes(user) == before
+    # synth's own dataset with a file of the user's inside: --overwrite names it, keeps all
+    ds = tmp_path / "ds"
+    shutil.copytree(lm_tiny, ds)
+    record = set(json.loads((ds / scenes.FILES_RECORD).read_text()))
+    assert record == set(_hashes(ds)) - {scenes.MANIFEST, scenes.FILES_RECORD}
+    (ds / "test" / "000001" / "notes.txt").write_text("user data")
+    before = _hashes(ds)
+    assert cli.main(["synth", "--preset", "lm-tiny", "--out", str(ds), "--seed", "9",
+                     "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "test/000001/notes.txt" in err and "move them first" in err
+    assert _hashes(ds) == before
+    # without it, synth's files go and the folders they emptied; nothing else
+    (ds / "test" / "000001" / "notes.txt").unlink()
+    (ds / "test" / ".000002.partial").mkdir()
+    (ds / "test" / ".000002.partial" / "half.png").write_bytes(b"x")
+    manifest = json.loads((ds / scenes.MANIFEST).read_text()) | {"seed": 9}
+    assert scenes._check_out_dir(ds, manifest, overwrite=True) == set()
+    assert set(_hashes(ds)) == {p.name for p in ds.iterdir()} == {scenes.FILES_RECORD,
+                                                                   scenes.MANIFEST}
+
+
+def test_an_older_dataset_without_a_record_is_not_overwritten(lm_tiny, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "old"
+    shutil.copytree(lm_tiny, ds)
+    (ds / scenes.FILES_RECORD).unlink()
+    before = _hashes(ds)
+    assert cli.main(["synth", "--preset", "lm-tiny", "--out", str(ds), "--seed", "9",
+                     "--overwrite"]) == 2
+    assert "kept no record of its files" in capsys.readouterr().err
+    assert _hashes(ds) == before
+
+
+def test_synth_refuses_an_out_that_holds_its_input_models(lm_tiny, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "d"
+    shutil.copytree(lm_tiny, ds)
+    before = _hashes(ds)
+    for out in (ds, ds / "models", ds / "models" / ".."):
+        assert cli.main(["synth", "--preset", "lm-tiny", "--models", str(ds / "models"),
+                         "--out", str(out), "--overwrite"]) == 2
+        err = capsys.readouterr().err
+        assert "contains the input --models" in err and str(ds / "models") in err
+    assert _hashes(ds) == before
+    # a damaged input is read, and refused, before anything is written
+    bad = tmp_path / "bad_models"
+    shutil.copytree(ds / "models", bad)
+    (bad / "models_info.json").write_text("{")
+    assert cli.main(["synth", "--preset", "lm-tiny", "--models", str(bad),
+                     "--out", str(tmp_path / "new")]) == 2
+    assert "models_info.json" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()

@@ -58,12 +58,16 @@ from hmapjax.data.presets import LMO_SCENE_ID, Preset, SynthError, with_frames
 from hmapjax.data.render import prepare_mesh, render, stack_meshes
 
 MANIFEST = "hmapjax_synth.json"
+FILES_RECORD = "hmapjax_synth_files.json"
+"""Every file synth wrote in the dataset folder (relative paths), updated after each scene:
+the proof --overwrite needs before it deletes anything."""
+SPLIT_DIRS = ("train", "val", "test")
 WIDTH, HEIGHT = 640, 480
 DEPTH_SCALE = 0.1  # mm per depth unit: 0.1 mm steps, up to 6.5 m in 16 bits (as YCB-V)
-MIN_VISIB_TARGET = 0.1
+MIN_VISIB_TARGET = 0.1  # BOP19 test targets: instances at least 10% visible
 # LM-O-like packing: footprint circles (half the box's xy diagonal) may overlap by 20%,
 # which box corners allow without the objects touching in most yaw combinations.
-PACKING = 0.8  # BOP19 test targets: instances at least 10% visible
+PACKING = 0.8
 
 
 # ----------------------------------------------------------------------------- layout
@@ -252,27 +256,109 @@ def _scene_plan(preset: Preset, obj_ids: list[int]):
     return plan
 
 
-def _check_out_dir(out: Path, manifest: dict, overwrite: bool):
+def _files(folder: Path, base: Path) -> set[str]:
+    """Relative (posix) paths of every file under `folder`, relative to `base`."""
+    return {q.relative_to(base).as_posix() for q in folder.rglob("*") if q.is_file()}
+
+
+def _read_record(out: Path) -> set[str] | None:
+    """The files synth has written in `out` (FILES_RECORD), None when there is no record."""
+    path = out / FILES_RECORD
+    if not path.exists():
+        return None
+    try:
+        files = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise SynthError(f"{path}: unreadable record of synth's files ({e}); delete the "
+                         "dataset yourself or choose another folder") from e
+    if not (isinstance(files, list) and all(isinstance(f, str) for f in files)):
+        raise SynthError(f"{path}: not a list of file names; delete the dataset yourself or "
+                         "choose another folder")
+    return set(files)
+
+
+def _write_record(out: Path, owned: set[str]) -> None:
+    write_json(out / FILES_RECORD, sorted(owned))
+
+
+def _is_partial(rel: str) -> bool:
+    """A file of a scene folder being written (`SPLIT/.NNNNNN.partial/...`)."""
+    parts = rel.split("/")
+    return len(parts) > 2 and parts[1].startswith(".") and parts[1].endswith(".partial")
+
+
+def _foreign(out: Path, owned: set[str]) -> list[str]:
+    ours = owned | {MANIFEST, FILES_RECORD}
+    return sorted(f for f in _files(out, out) if f not in ours and not _is_partial(f))
+
+
+def _remove_owned(out: Path, owned: set[str]) -> None:
+    """Delete synth's files (and its partial scenes), then the folders that became empty."""
+    for rel in owned | {FILES_RECORD}:
+        (out / rel).unlink(missing_ok=True)
+    for split in SPLIT_DIRS:
+        for tmp in (out / split).glob(".*.partial") if (out / split).is_dir() else ():
+            shutil.rmtree(tmp, ignore_errors=True)
+    for d in sorted((q for q in out.rglob("*") if q.is_dir()), key=lambda q: -len(q.parts)):
+        if not any(d.iterdir()):
+            d.rmdir()
+
+
+def _list(files: list[str], n: int = 8) -> str:
+    more = f" and {len(files) - n} more" if len(files) > n else ""
+    return ", ".join(files[:n]) + more
+
+
+def _check_out_dir(out: Path, manifest: dict, overwrite: bool) -> set[str]:
+    """Make `out` ready and return the files synth owns there (to resume with).
+
+    --overwrite deletes only files that FILES_RECORD proves synth wrote; any other file in
+    the way is an error that lists it, so a folder synth did not make is never emptied."""
     if out.exists() and not out.is_dir():
         raise SynthError(f"{out}: exists and is not a folder")
     old = out / MANIFEST
-    if old.exists() and not overwrite:
-        prev = json.loads(old.read_text())
-        if prev != manifest:
+    present = out.is_dir() and any(out.iterdir())
+    owned: set[str] = set()
+    if present and not old.exists():
+        what = (" (--overwrite replaces only a dataset hmapjax synth wrote)" if overwrite
+                else "")
+        raise SynthError(f"{out}: folder is not empty and was not made by hmapjax synth (no "
+                         f"{MANIFEST}); choose an empty or new folder{what}; in it: "
+                         f"{_list(sorted(_files(out, out)))}")
+    if old.exists():
+        try:
+            prev = json.loads(old.read_text())
+        except (OSError, ValueError) as e:
+            raise SynthError(f"{old}: unreadable ({e}); delete the dataset yourself or choose "
+                             "another folder") from e
+        record = _read_record(out)
+        if prev != manifest and not overwrite:
             diff = {k: (prev.get(k), v) for k, v in manifest.items() if prev.get(k) != v}
             raise SynthError(f"{out}: holds a dataset made with other arguments {diff} "
-                             "(was, now); pass --overwrite or choose another folder")
-    elif any(out.iterdir() if out.is_dir() else ()) and not old.exists() and not overwrite:
-        raise SynthError(f"{out}: folder is not empty and was not made by hmapjax synth; "
-                         "pass --overwrite or choose another folder")
-    if overwrite and out.exists():
-        for sub in ("train", "val", "test", "models"):
-            shutil.rmtree(out / sub, ignore_errors=True)
+                             "(was, now); pass --overwrite to replace it or choose another "
+                             "folder")
+        if overwrite:
+            if record is None:
+                raise SynthError(
+                    f"{out}: made by an older hmapjax synth that kept no record of its files "
+                    f"({FILES_RECORD}), so --overwrite cannot tell them from yours; rerun its "
+                    f"own synth command once (it resumes and writes the record), delete the "
+                    f"folder yourself, or choose another folder")
+            foreign = _foreign(out, record)
+            if foreign:
+                raise SynthError(f"{out}: --overwrite replaces only files hmapjax synth wrote "
+                                 f"(listed in {FILES_RECORD}); these are not, move them first: "
+                                 f"{_list(foreign)}")
+            _remove_owned(out, record)
+        else:
+            owned = record or set()
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / MANIFEST, manifest)
+        _write_record(out, owned)
     except OSError as e:
         raise SynthError(f"{out}: cannot write there ({e.strerror or e})") from e
+    return owned
 
 
 def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = None,
@@ -290,22 +376,30 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
     # frames folded into the preset: one manifest for one dataset, however it was asked for
     p = with_frames(preset, frames)
     out = Path(out)
+    if models_dir is not None:  # inputs read and checked before anything is written
+        models_dir = Path(models_dir)
+        src, dst = models_dir.resolve(), out.resolve()
+        if src == dst or src.is_relative_to(dst):
+            raise SynthError(f"--out {out} contains the input --models {models_dir}: synth "
+                             "writes models/ and the splits there; choose another --out")
+        models = bop.load_models(models_dir)
+    else:
+        models = procedural_models()
     manifest = json.loads(json.dumps({  # as it reads back: tuples become lists
         "preset": asdict(p), "seed": int(seed),
-        "models": None if models_dir is None else str(Path(models_dir).resolve())}))
-    _check_out_dir(out, manifest, overwrite)
-    if models_dir is None:
-        models = procedural_models()
-    else:
-        models = bop.load_models(models_dir)
+        "models": None if models_dir is None else str(models_dir.resolve())}))
     ids = sorted(models)[: p.n_objects] if p.n_objects else sorted(models)
     if len(ids) < 1:
         raise SynthError(f"{models_dir}: no models")
+    owned = _check_out_dir(out, manifest, overwrite)
     model_list = [models[i] for i in ids]
     write_models(out / "models", {i: models[i] for i in ids})
     K = np.asarray(LINEMOD_K, np.float64)
     write_camera(out, bop.Camera(WIDTH, HEIGHT, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
                                  DEPTH_SCALE))
+    owned |= {"camera.json", "models/models_info.json",
+              *(bop.model_path(out / "models", i).relative_to(out).as_posix() for i in ids)}
+    _write_record(out, owned)
     max_edge = _scene_max_edge(p, model_list, K)
     meshes = stack_meshes([prepare_mesh(m.vertices, m.faces, m.colors, max_edge=max_edge)
                            for m in model_list])
@@ -322,10 +416,13 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
         else:
             images = _write_scene(final, frame_fn, p, model_list, ids, target, n, K,
                                   (seed, split_i, scene_id), bar)
+        owned |= _files(final, out)
+        _write_record(out, owned)
         if split == "test":
             targets += _targets(scene_id, images, p.kind)
     bar.close()
     write_test_targets(out, targets)
+    _write_record(out, owned | {"test_targets_bop19.json"})
     return out
 
 
