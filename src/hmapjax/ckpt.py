@@ -13,18 +13,99 @@ Atomicity: orbax writes each step into `<step>.orbax-checkpoint-tmp-*` and renam
 complete (plus `commit_success.txt`), so a process killed mid-save leaves a temporary
 folder that `latest_step` / `restore_latest` never see; `cleanup_tmp_directories` removes
 it on the next start. Saves are synchronous: when `save` returns, the step is on disk.
+
+Damaged checkpoints (a file truncated or garbled after the save, e.g. by a full disk or a
+copy cut short): `restore_latest` / `restore_best` go through `restore_newest_valid`, which
+tries the candidate steps in turn (newest first; for the best, by rank), skips each one
+whose restore fails (orbax's JSONDecodeError, tensorstore's ValueError, an OSError...),
+warns with a DamagedCheckpointWarning naming the skipped step, the damaged file (the one
+the error names, else a JSON file of the step that no longer parses) and the error, and
+returns the first step that restores. When none does it raises CheckpointError naming the
+directory and every step tried with its file and error. An unreadable metrics file (which
+orbax reads for every step when it opens the directory) makes that step unranked, with a
+warning, rather than failing the open; `set_aside` moves damaged steps out of the directory
+(to `<directory>.damaged/`) so that a resumed run can save those steps again.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import re
+import warnings
 from pathlib import Path
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
 
-__all__ = ["Checkpoints", "abstract_like"]
+__all__ = ["Checkpoints", "CheckpointError", "DamagedCheckpointWarning", "abstract_like"]
+
+RESTORE_ERRORS = (ValueError, OSError, KeyError, TypeError, EOFError)
+"""What a damaged step raises from orbax's restore (JSONDecodeError is a ValueError, so are
+tensorstore's read errors); restore_newest_valid skips a step that raises one of them."""
+
+_JSON_SCAN_LIMIT = 64 << 20  # JSON files larger than this are not parsed when diagnosing
+
+
+class CheckpointError(ValueError):
+    """No checkpoint in a directory restores: every step tried is damaged (the message
+    names the directory and each step with its file and error)."""
+
+
+class DamagedCheckpointWarning(UserWarning):
+    """A checkpoint step was skipped (or left unranked) because a file of it is damaged."""
+
+
+class _Manager(ocp.CheckpointManager):
+    """orbax's CheckpointManager, except that a step whose metrics file does not read (orbax
+    reads them all when it opens a directory, and a truncated one fails the whole open)
+    counts as a step without metrics; the errors are kept in `damaged_metrics`."""
+
+    def __init__(self, *args, **kwargs):
+        self.damaged_metrics: dict[int, Exception] = {}
+        super().__init__(*args, **kwargs)
+
+    def _get_metrics(self, step: int):
+        try:
+            return super()._get_metrics(step)
+        except (ValueError, OSError) as e:  # JSONDecodeError is a ValueError
+            self.damaged_metrics[int(step)] = e
+            return None
+
+
+def _short(e: Exception, limit: int = 300) -> str:
+    msg = " ".join(str(e).split())
+    return f"{type(e).__name__}: {msg[:limit]}{'...' if len(msg) > limit else ''}"
+
+
+def damaged_files(step_dir: Path, error: Exception | None = None) -> list[Path]:
+    """The files of a checkpoint step folder that most likely made its restore fail: the
+    file(s) the error names (tensorstore names the file it could not read), else every
+    JSON file of the step (orbax's _METADATA, _CHECKPOINT_METADATA, array_metadatas/...,
+    metrics) that no longer parses, and empty files."""
+    if error is not None:
+        named = [Path(m) for m in re.findall(r'file "([^"]+)"', str(error))]
+        named = [p for p in named if p.is_file()]
+        if named:
+            return named[-1:]  # the innermost: tensorstore names the database first
+    bad = []
+    for p in sorted(step_dir.rglob("*")):
+        if not p.is_file():
+            continue
+        try:
+            with open(p, "rb") as f:
+                head = f.read(1)
+                if not head:
+                    bad.append(p)
+                    continue
+                if head not in (b"{", b"[") or p.stat().st_size > _JSON_SCAN_LIMIT:
+                    continue
+                f.seek(0)
+                json.loads(f.read())
+        except (OSError, ValueError):
+            bad.append(p)
+    return bad
 
 
 def abstract_like(tree, sharding=None):
@@ -74,7 +155,15 @@ class Checkpoints:
             best_fn=best_fn, best_mode=best_mode,
             preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
             enable_async_checkpointing=False, cleanup_tmp_directories=True, create=True)
-        self._mngr = ocp.CheckpointManager(self.directory, options=options)
+        self._rank = best_fn
+        self._best_mode = best_mode
+        self._mngr = _Manager(self.directory, options=options)
+        for step, e in sorted(self._mngr.damaged_metrics.items()):
+            warnings.warn(
+                f"checkpoint step {step} in {self.directory}: its metrics file "
+                f"{self.directory / str(step) / 'metrics' / 'metrics'} does not read "
+                f"({_short(e)}); the step is kept but not ranked for the best",
+                DamagedCheckpointWarning, stacklevel=2)
 
     # -- queries ---------------------------------------------------------------------------
     def latest_step(self) -> int | None:
@@ -122,15 +211,84 @@ class Checkpoints:
                                     f"(have {self.all_steps()})")
         return self._mngr.restore(int(step), args=ocp.args.StandardRestore(abstract_like(target)))
 
+    def restore_newest_valid(self, target, steps):
+        """(step, state) of the first of `steps` (in the order given: newest or best first)
+        whose checkpoint restores into `target`; every step skipped before it is warned
+        about (DamagedCheckpointWarning: the step, the damaged file, the error). (None, None)
+        when `steps` is empty; CheckpointError when none of them restores."""
+        failures = []
+        for step in steps:
+            try:
+                state = self.restore(step, target)
+            except RESTORE_ERRORS as e:
+                failures.append((step, self._why(step, e)))
+                continue
+            for bad, why in failures:
+                warnings.warn(f"checkpoint step {bad} in {self.directory} is skipped, it does "
+                              f"not restore ({why}); using step {step} instead",
+                              DamagedCheckpointWarning, stacklevel=3)
+            return step, state
+        if failures:
+            raise CheckpointError(
+                f"no checkpoint in {self.directory} restores; tried "
+                + "; ".join(f"step {bad} ({why})" for bad, why in failures)
+                + ". Move the damaged step folders away (or delete the workdir to start over)")
+        return None, None
+
+    def _why(self, step: int, e: Exception) -> str:
+        files = damaged_files(self.directory / str(step), e)
+        where = (f"damaged file {', '.join(map(str, files))}" if files
+                 else f"no damaged file found in {self.directory / str(step)}")
+        return f"{where}: {_short(e)}"
+
     def restore_latest(self, target):
-        """(step, state) of the latest checkpoint, or (None, None) when there is none."""
-        step = self.latest_step()
-        return (None, None) if step is None else (step, self.restore(step, target))
+        """(step, state) of the newest checkpoint that restores (older ones are tried when
+        newer ones are damaged, see restore_newest_valid), or (None, None) when there is
+        none."""
+        return self.restore_newest_valid(target, self.all_steps()[::-1])
 
     def restore_best(self, target):
-        """(step, state) of the best checkpoint, or (None, None) when there is none."""
-        step = self.best_step()
-        return (None, None) if step is None else (step, self.restore(step, target))
+        """(step, state) of the best checkpoint that restores (the best first, then the
+        other ranked steps by rank, then the unranked ones newest first), or (None, None)
+        when there is none."""
+        steps = self.all_steps()[::-1]
+        if self._rank is not None:
+            ranked = []
+            for s in steps:
+                m = self._mngr.metrics(s)
+                if m is not None and self.best_metric in m:
+                    ranked.append((self._rank(m), s))
+            ranked.sort(key=lambda vs: -vs[0] if self._best_mode == "max" else vs[0])
+            order = [s for _, s in ranked]
+            best = self.best_step()
+            if best in order:  # orbax's choice first (equal metrics: its tie-break)
+                order.remove(best)
+                order.insert(0, best)
+            steps = order + [s for s in steps if s not in order]
+        return self.restore_newest_valid(target, steps)
+
+    def set_aside(self, steps) -> list[Path]:
+        """Move the folders of `steps` (damaged ones) out of the directory, to
+        `<directory>.damaged/<step>` (`<step>-1`, ... when taken), so the steps can be saved
+        again; returns where they went. Only process 0 moves; every process reloads."""
+        moved = []
+        if jax.process_index() == 0:
+            dest_root = self.directory.with_name(self.directory.name + ".damaged")
+            for step in steps:
+                src = self.directory / str(step)
+                if not src.exists():
+                    continue
+                dest_root.mkdir(parents=True, exist_ok=True)
+                dest, n = dest_root / str(step), 0
+                while dest.exists():
+                    n += 1
+                    dest = dest_root / f"{step}-{n}"
+                src.rename(dest)
+                moved.append(dest)
+        if jax.process_count() > 1:
+            ocp.multihost.sync_global_processes("hmapjax:ckpt:set_aside")
+        self._mngr.reload()
+        return moved
 
     def close(self) -> None:
         self._mngr.wait_until_finished()

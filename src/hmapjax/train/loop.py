@@ -7,22 +7,33 @@ What it does, in order:
      command on every host; the cluster is found from the environment, e.g. SLURM or
      the JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID variables; only
      process 0 writes log.jsonl and config.json, every process takes part in saves).
-  2. Resolves the config over train.config.default_config(); compares it with the
-     workdir's config.json (a different run -> ConfigError naming the differing keys;
-     the RESUME_SAFE_KEYS such as steps may change) and writes it.
-  3. Builds the task (train/tasks.py), calls its prepare(), builds the model from
+  2. Resolves the config over train.config.default_config(), then locks the workdir for
+     the whole run (`lock_workdir`: an exclusive, non-blocking fcntl.flock on
+     workdir/.lock, taken by process 0, which writes its pid, host and start time into the
+     file). A second train on the same workdir fails at once with WorkdirLockedError
+     naming the workdir and the holder's pid and host. The kernel drops the lock of a
+     process that dies (even by SIGKILL), so a lock file left behind by a dead run does
+     not block: the next train takes it over and says whose it was.
+  3. Compares the config with the workdir's config.json (a different run -> ConfigError
+     naming the differing keys; the RESUME_SAFE_KEYS such as steps may change) and
+     writes it.
+  4. Builds the task (train/tasks.py), calls its prepare(), builds the model from
      config.seed and the optimizer (train/steps.py); restores the latest checkpoint of
      workdir/checkpoints when there is one and continues from its step (log.jsonl is cut
-     back to that step so it reads as one run).
-  4. Jits one step that makes the batch on device from (seed, step), shards it over the
+     back to that step so it reads as one run). A damaged latest checkpoint is skipped
+     with a DamagedCheckpointWarning (ckpt.py: the step, the file, the error) and the run
+     resumes from the newest one that restores; the damaged newer steps are moved to
+     workdir/checkpoints.damaged/ so they can be saved again. When none restores:
+     CheckpointError naming the directory, steps and files.
+  5. Jits one step that makes the batch on device from (seed, step), shards it over the
      "data" mesh axis (train/sharding.py), and applies the update; the state is donated.
-  5. Every config.log_every steps: a JSON line in workdir/log.jsonl with the interval means
+  6. Every config.log_every steps: a JSON line in workdir/log.jsonl with the interval means
      of loss and metrics, skipped steps, lr and steps/s (the only device_get, besides the
      skip-streak check every config.max_skipped steps).
      Every config.eval_every steps (and at each checkpoint): task.evaluate, a JSON line
      {"step", "eval": {...}}. Every config.ckpt_every steps and at the end: a checkpoint
      (ckpt.py; the latest config.keep plus the best by config.best_metric).
-  6. Non-finite loss/grads: the step is not applied (steps.py). When config.max_skipped
+  7. Non-finite loss/grads: the step is not applied (steps.py). When config.max_skipped
      consecutive steps were skipped the run stops with NonFiniteLossError; no checkpoint
      is written during a streak of skipped steps, so the latest checkpoint is good.
 """
@@ -30,9 +41,13 @@ What it does, in order:
 from __future__ import annotations
 
 import dataclasses
+import datetime
+import fcntl
 import json
 import math
 import os
+import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -44,6 +59,7 @@ import numpy as np
 from flax import nnx
 
 from hmapjax import ckpt
+from hmapjax.ckpt import CheckpointError
 from hmapjax.train import sharding
 from hmapjax.train.config import (
     RESUME_SAFE_KEYS,
@@ -62,12 +78,18 @@ from hmapjax.train.steps import (
 )
 from hmapjax.train.tasks import get_task
 
-__all__ = ["train", "TrainResult", "NonFiniteLossError", "resolve_config", "restore_model",
-           "make_step_fn", "state_maker"]
+__all__ = ["train", "TrainResult", "NonFiniteLossError", "WorkdirLockedError", "CheckpointError",
+           "lock_workdir", "WorkdirLock", "resolve_config", "restore_model", "make_step_fn",
+           "state_maker"]
 
 
 class NonFiniteLossError(RuntimeError):
     """The loss or gradients were non-finite for config.max_skipped consecutive steps."""
+
+
+class WorkdirLockedError(RuntimeError):
+    """Another train holds the workdir's lock (the message names the workdir and the
+    holder's pid and host)."""
 
 
 @dataclasses.dataclass
@@ -132,8 +154,11 @@ def check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
         except json.JSONDecodeError as e:
             raise ConfigError(f"{cfg_path} is not valid JSON ({e}); move it away to start "
                               f"a new run there") from None
-    elif (step := ckpts.latest_step()) is not None:
-        saved, source = ckpts.config(step), f"checkpoint {step} in {ckpts.directory}"
+    else:  # the newest step whose metadata still reads (a damaged one has no config)
+        for step in ckpts.all_steps()[::-1]:
+            if (saved := ckpts.config(step)) is not None:
+                source = f"checkpoint {step} in {ckpts.directory}"
+                break
     if saved is not None:
         ignore = RESUME_SAFE_KEYS
         if config.optimizer.schedule != "constant":  # steps set the length of the curve
@@ -145,6 +170,105 @@ def check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
                 f"{'; '.join(diff)}. Use another --workdir, or delete this one to start over")
     if jax.process_index() == 0:
         _write_atomic(cfg_path, config.to_json(indent=2) + "\n")
+
+
+# -- the workdir lock --------------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+
+
+def _read_holder(f) -> dict:
+    """The holder record in an open lock file ({} when empty or unreadable)."""
+    f.seek(0)
+    try:
+        holder = json.loads(f.read() or "{}")
+    except ValueError:
+        return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def _pid_running(pid) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError, TypeError, OverflowError):
+        return True  # another user's process (or no pid to check): assume it runs
+    return True
+
+
+def _who(holder: dict) -> str:
+    return (f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')}, started "
+            f"{holder.get('started', '?')}")
+
+
+class WorkdirLock:
+    """An exclusive lock on a train workdir, held until `release()` (or the end of a `with`
+    block, or the process). See `lock_workdir`."""
+
+    def __init__(self, workdir: Path, file, took_over: dict | None):
+        self.workdir, self.path, self._file = workdir, workdir / LOCK_NAME, file
+        self.took_over = took_over  # the record of a dead holder whose file was taken over
+
+    def release(self) -> None:
+        if self._file is None:
+            return
+        try:  # empty the file first: a lock file with a pid in it means a run that died
+            self._file.seek(0)
+            self._file.truncate()
+            self._file.flush()
+        finally:
+            fcntl.flock(self._file, fcntl.LOCK_UN)
+            self._file.close()
+            self._file = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def lock_workdir(workdir) -> WorkdirLock:
+    """Take the exclusive lock of a train workdir: a non-blocking fcntl.flock on
+    workdir/.lock, which then holds {"pid", "host", "started"} of this process.
+
+    Raises WorkdirLockedError at once when another process holds it (the message names the
+    workdir and the holder's pid, host and start time). flock locks die with their process,
+    so a file left by a run that was killed does not block; it is taken over, with a line
+    on stderr naming the pid that left it (and whether it still runs, on this host)."""
+    workdir = Path(workdir)
+    path = workdir / LOCK_NAME
+    f = open(os.open(path, os.O_RDWR | os.O_CREAT, 0o644), "r+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:  # BlockingIOError: held by another open file (process)
+        holder = _read_holder(f)
+        for _ in range(20):  # the holder may be between taking the lock and writing it
+            if holder:
+                break
+            time.sleep(0.025)
+            holder = _read_holder(f)
+        f.close()
+        raise WorkdirLockedError(
+            f"workdir {workdir} is in use by another train ({_who(holder)}; lock file "
+            f"{path}). Wait for it to end, stop it (kill {holder.get('pid', '?')}), or use "
+            f"another --workdir") from None
+    took_over = _read_holder(f) or None
+    record = {"pid": os.getpid(), "host": socket.gethostname(),
+              "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+    f.seek(0)
+    f.truncate()
+    f.write(json.dumps(record) + "\n")
+    f.flush()
+    if took_over is not None:
+        same_host = took_over.get("host") == record["host"]
+        state = ("which is no longer running" if same_host and not
+                 _pid_running(took_over.get("pid"))
+                 else "which no longer holds it")
+        print(f"{workdir}: taking over the lock file {path} left by {_who(took_over)}, "
+              f"{state}", file=sys.stderr, flush=True)
+    return WorkdirLock(workdir, f, took_over)
 
 
 def _cut_log(path: Path, step: int) -> None:
@@ -211,8 +335,10 @@ def make_step_fn(config, task, tx, lr_fn, graphdef, mesh):
 
 
 def restore_model(workdir, *, best: bool = False, config=None):
-    """(model, step) from a run's checkpoint (the latest, or the best by best_metric).
-    The config is read from workdir/config.json unless given."""
+    """(model, step) from a run's checkpoint (the latest, or the best by best_metric) that
+    restores: a damaged one is skipped for the next (newest first; for the best, by rank)
+    with a DamagedCheckpointWarning, and CheckpointError names the directory, steps and
+    files when none restores. The config is read from workdir/config.json unless given."""
     workdir = Path(workdir)
     if config is None:
         cfg_path = workdir / "config.json"
@@ -234,28 +360,35 @@ def restore_model(workdir, *, best: bool = False, config=None):
 
 
 def train(config, workdir) -> TrainResult:
-    """Train `config` in `workdir` (created if needed); resumes from its latest checkpoint.
-    See the module docstring for what is written and when."""
+    """Train `config` in `workdir` (created if needed); resumes from its latest checkpoint
+    that restores. Holds the workdir's lock throughout (WorkdirLockedError when another
+    train holds it). See the module docstring for what is written and when."""
     if config.get("distributed", False):
         jax.distributed.initialize()
     config = resolve_config(config)
-    task, tx, lr_fn = _build(config)
-    evaluate = getattr(task, "evaluate", None)
-    if config.best_metric and evaluate is None:
-        raise ConfigError(f"config.best_metric={config.best_metric!r} but task "
-                          f"{config.task!r} has no evaluate()")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     lead = jax.process_index() == 0
-    ckpts = ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
-                             best_metric=config.best_metric or None, best_mode=config.best_mode)
+    lock = lock_workdir(workdir) if lead else None  # process 0 stands for the whole job
     try:
-        check_workdir(config, workdir, ckpts)
-        if callable(getattr(task, "prepare", None)):
-            task.prepare(config, workdir)
-        return _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead)
+        task, tx, lr_fn = _build(config)
+        evaluate = getattr(task, "evaluate", None)
+        if config.best_metric and evaluate is None:
+            raise ConfigError(f"config.best_metric={config.best_metric!r} but task "
+                              f"{config.task!r} has no evaluate()")
+        ckpts = ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
+                                 best_metric=config.best_metric or None,
+                                 best_mode=config.best_mode)
+        try:
+            check_workdir(config, workdir, ckpts)
+            if callable(getattr(task, "prepare", None)):
+                task.prepare(config, workdir)
+            return _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead)
+        finally:
+            ckpts.close()
     finally:
-        ckpts.close()
+        if lock is not None:
+            lock.release()
 
 
 def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
@@ -268,10 +401,17 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
     sharding.check_batch(shapes, mesh, config.batch_size)
 
     graphdef, make_state = state_maker(task, config, tx)
-    start, state = ckpts.restore_latest(
+    start, state = ckpts.restore_latest(  # the newest that restores (warns of the others)
         ckpt.abstract_like(jax.eval_shape(make_state), repl))
     if state is None:  # a fresh run: initialise on device, in one compiled program
         state = jax.jit(make_state, out_shardings=repl)()
+    elif damaged := [s for s in ckpts.all_steps() if s > start]:
+        # newer steps that did not restore: out of the way, so the run can save them again
+        moved = ckpts.set_aside(damaged)
+        if lead:
+            print(f"{workdir}: resuming from step {start}; moved the damaged checkpoint "
+                  f"step(s) {damaged} to {', '.join(map(str, moved))}", file=sys.stderr,
+                  flush=True)
     start = start or 0
     log_path = workdir / "log.jsonl"
     if lead:
