@@ -137,3 +137,28 @@ def test_crop_pool_round_trips_and_bad_pools_name_the_file(lmo_tiny, tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(bop.BOPFormatError, match="bad.npz: not a crop pool"):
         load_pool(tmp_path / "bad.npz")
+
+
+def test_crop_pool_never_changes_the_mix_behind_the_configs_back(lmo_tiny, tmp_path):
+    import dataclasses
+    import shutil
+
+    from hmapjax.data.crop_pool import build_crop_pool
+
+    # no train split: an error naming it and the way out, not 100% rendered crops
+    bare = tmp_path / "bare"
+    shutil.copytree(lmo_tiny / "models", bare / "models")
+    with pytest.raises(bop.BOPFormatError, match=r"real crops cut from the train split.*"
+                                                 r"synthetic_fraction 0.5.*folder not found"):
+        build_crop_pool(bare, OBJ, 6, CFG, chunk=6, progress=False)
+    # a damaged train split: the damaged file named
+    dmg = tmp_path / "dmg"
+    shutil.copytree(lmo_tiny, dmg)
+    sdir = bop.scene_path(dmg, "train", OBJ)
+    (sdir / "scene_gt.json").write_text("[")
+    with pytest.raises(bop.BOPFormatError, match=rf"train/{OBJ:06d}/scene_gt.json: malformed JSON"):
+        build_crop_pool(dmg, OBJ, 6, CFG, chunk=6, progress=False)
+    # asked for rendered crops alone, it reads no frame and renders them all
+    pool = build_crop_pool(bare, OBJ, 6, dataclasses.replace(CFG, synthetic_fraction=1.0),
+                           seed=5, chunk=6, progress=False)
+    assert pool["synthetic"].tolist() == [True] * 6
