@@ -112,3 +112,37 @@ def test_to_backend_size_moves_peaks_with_the_window_map():
     img = np.linalg.solve(np.asarray(A), [20.0, 31.0, 1.0])  # the image point of the peak
     w2 = np.asarray(A2) @ img
     np.testing.assert_allclose(w2[:2], [40.5, 62.5], atol=1e-4)
+
+
+def test_a_pose_outside_its_window_or_behind_the_camera_is_not_valid(windows):
+    """The rule of be.plausible_pose, pinned at hand-placed poses: the GT poses pass; a box
+    centre placed (by back-projecting a window pixel at a depth) 0.9 window sides outside
+    the window passes and 1.1 fails; behind the camera, 1e14 mm away (the row an untrained
+    stage 1 once wrote as valid), 20x nearer or farther, or NaN: not valid."""
+    w, S = windows, 128
+    c = 0.5 * (w["corners"][0] + w["corners"][7])
+    R, A, Kw = w["R"][0], w["A"][0], w["K"][0]
+    z = w["t"][0][2]
+
+    def t_at(u, v, depth):
+        x = depth * np.linalg.solve(A @ Kw, np.array([u, v, 1.0]))
+        x = x / x[2] * depth
+        return x - R @ c
+
+    cases = {
+        "gt": w["t"][0], "0.9 sides left": t_at(-0.9 * S, S / 2, z),
+        "1.1 sides left": t_at(-1.1 * S, S / 2, z), "1.1 sides below": t_at(S / 2, 2.1 * S, z),
+        "behind": np.array([0.0, 0.0, -z]) - R @ c, "far": np.array([8e12, 2e14, 6e14]),
+        "20x nearer": t_at(S / 2, S / 2, z / 20), "5x farther": t_at(S / 2, S / 2, 5 * z),
+        "20x farther": t_at(S / 2, S / 2, 20 * z),
+        "nan": np.full(3, np.nan)}
+    n = len(cases)
+    ok = be.plausible_pose(np.broadcast_to(R, (n, 3, 3)), np.stack(list(cases.values())),
+                           np.broadcast_to(A, (n, 3, 3)), np.broadcast_to(Kw, (n, 3, 3)),
+                           np.broadcast_to(w["corners"], (n, 8, 3)), S)
+    assert dict(zip(cases, np.asarray(ok).tolist(), strict=True)) == {
+        "gt": True, "0.9 sides left": True, "1.1 sides left": False, "1.1 sides below": False,
+        "behind": False, "far": False, "20x nearer": False, "5x farther": True,
+        "20x farther": False, "nan": False}
+    assert np.asarray(be.plausible_pose(w["R"], w["t"], w["A"], w["K"],
+                                        np.broadcast_to(w["corners"], (3, 8, 3)), S)).all()

@@ -17,6 +17,12 @@ mapped through A^-1 and posed with the image's K, so a window's scale does not m
 
 Windows are BACKEND_SIZE (128) px, the paper's: radii and thresholds are in those pixels
 (pipeline.stage1.to_backend_size resizes a smaller stage-1 output).
+
+A pose is `ok` when its scorer succeeded (enough distinct points, a finite, non-degenerate
+solve) and it is plausible for the window it came from (`plausible_pose`): the object's box
+centre in front of the camera, projecting into the window grown by PLAUSIBLE_MARGIN window
+sides on every side, at an apparent size within PLAUSIBLE_SIZE_RATIO of the window side.
+A pose that fails is reported as no pose (never scored as a pose of the object).
 """
 
 from __future__ import annotations
@@ -114,6 +120,42 @@ def check_method(name: str, available=None) -> Method:
     return METHODS[name]
 
 
+PLAUSIBLE_MARGIN = 1.0
+"""How far outside its window (in window sides, on every side) a pose may put the object's
+box centre and still be a pose of the window's object: a window is cut around the object
+(detector box or GT box x 1.2-1.5), so a centre more than a whole window away is a failed
+solve, not a localisation error."""
+
+PLAUSIBLE_SIZE_RATIO = 10.0
+"""How far (as a factor either way) the object's apparent size at the pose (its box
+diagonal in window px) may be from the window side: windows are cut at ~1.5x the object's
+size, so a pose 10x nearer or farther than that (e.g. t ~ 1e14 mm from a blank heatmap's
+degenerate pool) is not a pose of the window's object."""
+
+
+def plausible_pose(R, t, A, K, corners, size: int):
+    """(W,) bool: the poses R (W,3,3), t (W,3) put the box (corners (W,8,3) mm) in front of
+    the camera K (W,3,3), its centre projected through the image -> window map A (W,3,3)
+    within the window of `size` px grown by PLAUSIBLE_MARGIN sides, at an apparent size
+    (box diagonal x the window's focal length / depth) within PLAUSIBLE_SIZE_RATIO of
+    `size`. False for non-finite poses. jnp; jit/vmap-safe."""
+    R, t, A, K, corners = (jnp.asarray(x, jnp.float32) for x in (R, t, A, K, corners))
+    centre = 0.5 * (corners[..., 0, :] + corners[..., 7, :])
+    x = jnp.einsum("...ij,...j->...i", R, centre) + t
+    z = x[..., 2]
+    front = jnp.isfinite(x).all(-1) & (z > 0)
+    zs = jnp.where(front, z, 1.0)
+    uv = jnp.einsum("...ij,...j->...i", A @ K, x / zs[..., None])
+    uv = uv[..., :2] / jnp.where(jnp.abs(uv[..., 2:]) > 0, uv[..., 2:], 1.0)
+    lo, hi = -PLAUSIBLE_MARGIN * size, (1.0 + PLAUSIBLE_MARGIN) * size
+    inside = jnp.all((uv >= lo) & (uv <= hi), -1)
+    AK = A @ K
+    focal = jnp.sqrt(jnp.abs(jnp.linalg.det(AK[..., :2, :2])))  # window px per unit x/z
+    apparent = focal * jnp.linalg.norm(corners[..., 7, :] - corners[..., 0, :], axis=-1) / zs
+    sized = (apparent >= size / PLAUSIBLE_SIZE_RATIO) & (apparent <= size * PLAUSIBLE_SIZE_RATIO)
+    return front & inside & sized
+
+
 def _select(grouping, pg, heatmaps, peak_threshold):
     if grouping == "max":
         return grouping_lib.max_select(heatmaps, threshold=peak_threshold)
@@ -153,6 +195,7 @@ def _backend(key, heatmaps, A, K, corners, grouping, scoring, config, pg, net):
     out = {"selection": sel, "pool": corr}
     if scoring != "ransac":
         R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, box)
+        ok = ok & plausible_pose(R, t, A, K, corners, heatmaps.shape[1])
         out.update(R=R, t=t, ok=ok)
         if w:
             out["weights"] = w[0]
@@ -188,5 +231,9 @@ def run_backend(key, heatmaps, A, K, corners, method: str, *, pg: Net | None = N
     if m.scoring == "ransac":
         p = out["pool"]
         R, t, ok, _ = ransac_pnp(p["uv_image"], p["xyz"], p["valid"], np.asarray(K))
+        ok = ok & np.asarray(_plausible(R, t, A, K, corners, heatmaps.shape[1]))
         out.update(R=R, t=t, ok=ok)
     return out
+
+
+_plausible = jax.jit(plausible_pose, static_argnums=5)

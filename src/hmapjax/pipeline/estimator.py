@@ -22,6 +22,7 @@ heatmaps have the strongest per-channel peaks.
 from __future__ import annotations
 
 import json
+import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -281,6 +282,11 @@ def find_stages(run_dir) -> dict:
         task = cfg.get("task")
         if task == "heatmap":
             obj = int(cfg["heatmap"]["obj_id"])
+            named = re.fullmatch(r"obj_(\d+)", wd.name)
+            if named and int(named.group(1)) != obj:
+                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
+                                 f"but its config.json trains object {obj} (heatmap.obj_id); "
+                                 f"rename the folder obj_{obj:06d} or fix the config")
             if obj in found["stage1"]:
                 warnings.warn(f"{wd}: a second stage-1 run of object {obj}, ignored",
                               stacklevel=2)
