@@ -30,19 +30,26 @@ def _tiny_dataset(root: Path):
 
 
 def test_check_bop_summarises_a_dataset(tmp_path, capsys):
+    """The summary, then every file hmapjax would miss (this folder has no images, masks or
+    scene_gt_info.json), then the count; rc 1 (tests/test_faults.py: rc 0 when clean)."""
     _tiny_dataset(tmp_path)
-    assert cli.main(["check-bop", str(tmp_path)]) == 0
+    assert cli.main(["check-bop", str(tmp_path)]) == 1
     out = capsys.readouterr().out
     assert "1 models" in out and "split test: 1 scenes, 1 images" in out and "{1: 1}" in out
+    scene = tmp_path / "test" / "000001"
+    assert f"{scene / 'scene_gt_info.json'}: file not found" in out
+    assert f"{scene / 'mask_visib'}: folder not found" in out
+    assert f"{scene / 'rgb' / '000000.{png,jpg}'}: file not found" in out
+    assert out.splitlines()[-1].startswith("3 problems in 3 files")
 
 
 def test_check_bop_reports_the_bad_file(tmp_path, capsys):
     _tiny_dataset(tmp_path)
     gt = tmp_path / "test" / "000001" / "scene_gt.json"
     gt.write_text(json.dumps({"0": [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "obj_id": 1}]}))
-    assert cli.main(["check-bop", str(tmp_path)]) == 2
-    err = capsys.readouterr().err
-    assert "scene_gt.json" in err and "cam_t_m2c" in err
+    assert cli.main(["check-bop", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert f"{gt}: image '0', entry 0: missing key 'cam_t_m2c'" in out
 
 
 @pytest.fixture(scope="module")

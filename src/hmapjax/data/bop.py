@@ -4,8 +4,12 @@ BOP is the layout of LineMOD, Occluded LineMOD, YCB-Video and the other datasets
 BOP benchmark; field names follow bop_toolkit's ``docs/bop_datasets_format.md``
 (https://github.com/thodan/bop_toolkit). All lengths are in mm, ``R`` maps model to camera
 coordinates (``x_cam = R @ x_model + t``), image ids and object ids are ints. Every problem
-with the data on disk raises :class:`BOPFormatError` naming the file and the key. The record
-types live in :mod:`hmapjax.data.bop_types`; this module is the one to import.
+with the data on disk raises :class:`BOPFormatError` naming the file and the key, values the
+rest of the code cannot use included (a non-finite or non-positive diameter, size_*, fx, fy
+or depth_scale; the ``*_problems`` functions list them), at the first one;
+:mod:`hmapjax.data.bop_check` (``hmapjax check-bop``) collects every problem of a folder
+instead. The record types live in :mod:`hmapjax.data.bop_types`; this module is the one to
+import.
 """
 
 from __future__ import annotations
@@ -61,7 +65,9 @@ __all__ = [
     "ModelInfo", "ResultRow", "Scene", "SceneImage", "TestTarget", "depth_path", "mask_path",
     "model_diameter", "model_path", "rgb_path", "scene_path", "list_scenes", "load_camera",
     "load_depth", "load_image", "load_mask", "load_models", "load_models_info", "load_scene",
-    "load_test_targets", "read_json", "read_results_csv", "atomic_write", "write_camera",
+    "load_test_targets", "read_json", "read_results_csv", "find_rgb", "camera_problems",
+    "gt_problems", "model_info_problems", "scene_image_problems", "size_message",
+    "atomic_write", "write_camera",
     "write_depth", "write_image", "write_json", "write_mask", "write_model", "write_models",
     "write_models_info", "write_results_csv", "write_scene", "write_scene_camera",
     "write_scene_gt", "write_scene_gt_info", "write_test_targets",
@@ -142,6 +148,7 @@ def _id_map(obj, path, what: str) -> dict[int, Any]:
 
 
 def _parse_model_info(obj_id: int, d, where: str) -> ModelInfo:
+    """One models_info entry, structure only (keys present, numbers of the right count)."""
     mins = np.array([_number(_key(d, f"min_{a}", where), where, f"min_{a}") for a in "xyz"])
     sizes = np.array([_number(_key(d, f"size_{a}", where), where, f"size_{a}") for a in "xyz"])
     diameter = _number(d["diameter"], where, "diameter") if "diameter" in d else None
@@ -164,11 +171,49 @@ def _parse_model_info(obj_id: int, d, where: str) -> ModelInfo:
                      symmetries_discrete=sym_d, symmetries_continuous=conts)
 
 
+def _finite_positive(x) -> bool:
+    return bool(np.isfinite(x) and x > 0)
+
+
+def model_info_problems(info: ModelInfo, zero_size_ok: bool = False) -> list[str]:
+    """Messages ("key 'K' ...") for the values of a models_info entry that hmapjax cannot
+    use: a diameter (ADD's 0.1 d threshold) that is not finite and > 0, a non-finite
+    min_*, a size_* (the box whose corners are the heatmap targets) that is not finite and
+    > 0 (>= 0 with zero_size_ok, for load_models to compare with a flat mesh), a non-finite
+    symmetry."""
+    out = []
+    if info.diameter is not None and not _finite_positive(info.diameter):
+        out.append(f"key 'diameter' must be a finite number > 0, got {info.diameter!r}")
+    for a, lo, size in zip("xyz", info.mins, info.sizes, strict=True):
+        if not np.isfinite(lo):
+            out.append(f"key 'min_{a}' must be finite, got {float(lo)!r}")
+        if not (np.isfinite(size) and (size > 0 or (zero_size_ok and size == 0))):
+            out.append(f"key 'size_{a}' must be a finite number > 0, got {float(size)!r}")
+    for i, s in enumerate(info.symmetries_discrete):
+        if not np.isfinite(s).all():
+            out.append(f"key 'symmetries_discrete[{i}]' has a non-finite value")
+    for i, s in enumerate(info.symmetries_continuous):
+        if not (np.isfinite(s["axis"]).all() and np.isfinite(s["offset"]).all()):
+            out.append(f"key 'symmetries_continuous[{i}]' has a non-finite value")
+    return out
+
+
+def _models_info(path, zero_size_ok: bool = False) -> dict[int, ModelInfo]:
+    infos = {}
+    for i, d in _id_map(read_json(path), path, "object").items():
+        where = f"{path}: object '{i}'"
+        infos[i] = _parse_model_info(i, d, where)
+        for msg in model_info_problems(infos[i], zero_size_ok):
+            _fail(where, msg)
+    return infos
+
+
 def load_models_info(path) -> dict[int, ModelInfo]:
-    """Parse ``models_info.json`` into {obj_id: ModelInfo}."""
-    path = Path(path)
-    return {i: _parse_model_info(i, d, f"{path}: object '{i}'")
-            for i, d in _id_map(read_json(path), path, "object").items()}
+    """Parse ``models_info.json`` into {obj_id: ModelInfo}. Raises BOPFormatError naming the
+    file, object and key for a diameter or size_* that is not a finite number > 0 (and
+    any non-finite value; model_info_problems): a size of 0, which only a flat mesh can
+    have, gives a box with coincident corners."""
+    return _models_info(Path(path))
 
 
 def _ply_texture_files(path: Path) -> list[str]:
@@ -216,17 +261,30 @@ def _load_mesh(path: Path):
     return vertices, faces, colors
 
 
+FLAT_TOL = 1e-3
+"""A size_* of 0 in models_info.json is the mesh's when its vertices span at most
+FLAT_TOL x its largest extent along that axis (load_models)."""
+
+
 def load_models(models_dir, obj_ids=None) -> dict[int, Model]:
-    """Load ``models_info.json`` and ``obj_XXXXXX.ply`` of ``obj_ids`` (default: all listed)."""
+    """Load ``models_info.json`` and ``obj_XXXXXX.ply`` of ``obj_ids`` (default: all listed).
+
+    As load_models_info, except that a size_* of 0 is accepted where the mesh is flat
+    along that axis (FLAT_TOL; a planar model) and raises BOPFormatError where it is not."""
     models_dir = Path(models_dir)
     info_path = models_dir / "models_info.json"
-    infos = load_models_info(info_path)
+    infos = _models_info(info_path, zero_size_ok=True)
     models = {}
     for obj_id in sorted(infos) if obj_ids is None else obj_ids:
         if obj_id not in infos:
             _fail(info_path, f"no entry for object '{obj_id}'")
         info = infos[obj_id]
         vertices, faces, colors = _load_mesh(model_path(models_dir, obj_id))
+        extent = vertices.max(0).astype(np.float64) - vertices.min(0)
+        for a, size, ext in zip("xyz", info.sizes, extent, strict=True):
+            if size == 0 and ext > FLAT_TOL * extent.max():
+                _fail(f"{info_path}: object '{obj_id}'", f"key 'size_{a}' is 0 but the mesh "
+                      f"{model_path(models_dir, obj_id).name} spans {ext:.4g} mm along {a}")
         diameter = model_diameter(vertices) if info.diameter is None else info.diameter
         models[obj_id] = Model(
             obj_id=obj_id, vertices=vertices, faces=faces, colors=colors, diameter=diameter,
@@ -238,13 +296,32 @@ def load_models(models_dir, obj_ids=None) -> dict[int, Model]:
 # ----------------------------------------------------------------------------- scenes
 
 
-def load_camera(dataset_dir, filename: str = "camera.json") -> Camera:
-    """Parse ``DATASET/camera.json`` (some datasets name it e.g. camera_primesense.json)."""
-    path = Path(dataset_dir) / filename
-    d = read_json(path)
+def _parse_camera(d, path) -> Camera:
     v = {k: _number(_key(d, k, path), path, k) for k in ("cx", "cy", "fx", "fy", "depth_scale")}
     return Camera(width=_int(_key(d, "width", path), path, "width"),
                   height=_int(_key(d, "height", path), path, "height"), **v)
+
+
+def camera_problems(cam: Camera) -> list[str]:
+    """Messages ("key 'K' ...") for camera.json values hmapjax cannot use: a width,
+    height, fx, fy or depth_scale that is not a finite number > 0, a non-finite cx or cy.
+    (bop_check also wants the principal point inside the image; the loader does not: a
+    camera.json may describe the full sensor of cropped images.)"""
+    out = [f"key '{k}' must be a finite number > 0, got {getattr(cam, k)!r}"
+           for k in ("width", "height", "fx", "fy", "depth_scale")
+           if not _finite_positive(getattr(cam, k))]
+    return out + [f"key '{k}' must be finite, got {getattr(cam, k)!r}" for k in ("cx", "cy")
+                  if not np.isfinite(getattr(cam, k))]
+
+
+def load_camera(dataset_dir, filename: str = "camera.json") -> Camera:
+    """Parse ``DATASET/camera.json`` (some datasets name it e.g. camera_primesense.json).
+    Raises BOPFormatError naming the file and key for a value camera_problems rejects."""
+    path = Path(dataset_dir) / filename
+    cam = _parse_camera(read_json(path), path)
+    for msg in camera_problems(cam):
+        _fail(path, msg)
+    return cam
 
 
 def list_scenes(split_dir) -> list[int]:
@@ -279,10 +356,56 @@ def _image_lists(path: Path, images: dict[int, SceneImage]) -> dict[int, list]:
     return out
 
 
+def _parse_scene_image(im_id: int, c, w: str) -> SceneImage:
+    """One scene_camera.json entry, structure only."""
+    im = SceneImage(im_id=im_id, K=_numbers(_key(c, "cam_K", w), 9, w, "cam_K").reshape(3, 3),
+                    depth_scale=_number(_key(c, "depth_scale", w), w, "depth_scale"))
+    if "cam_R_w2c" in c or "cam_t_w2c" in c:
+        im.R_w2c = _rotation(_key(c, "cam_R_w2c", w), w, "cam_R_w2c")
+        im.t_w2c = _numbers(_key(c, "cam_t_w2c", w), 3, w, "cam_t_w2c")
+    return im
+
+
+def scene_image_problems(im: SceneImage) -> list[str]:
+    """Messages ("key 'K' ...") for the values of a scene_camera.json entry hmapjax cannot
+    use: a cam_K with a non-finite value or fx, fy <= 0, a depth_scale that is not a
+    finite number > 0, a non-finite world->camera pose."""
+    out = []
+    K = np.asarray(im.K)
+    if not np.isfinite(K).all():
+        out.append(f"key 'cam_K' has a non-finite value: {K.ravel().tolist()}")
+    else:
+        out += [f"key 'cam_K': {name} = K[{i}] must be > 0, got {float(K.flat[i])!r}"
+                for name, i in (("fx", 0), ("fy", 4)) if not K.flat[i] > 0]
+    if not _finite_positive(im.depth_scale):
+        out.append(f"key 'depth_scale' must be a finite number > 0, got {im.depth_scale!r}")
+    for k in ("R_w2c", "t_w2c"):
+        x = getattr(im, k)
+        if x is not None and not np.isfinite(x).all():
+            out.append(f"key 'cam_{k}' has a non-finite value")
+    return out
+
+
+def _parse_gt(e, w: str) -> GTInstance:
+    """One scene_gt.json entry, structure only."""
+    return GTInstance(obj_id=_int(_key(e, "obj_id", w), w, "obj_id"),
+                      R=_rotation(_key(e, "cam_R_m2c", w), w, "cam_R_m2c"),
+                      t=_numbers(_key(e, "cam_t_m2c", w), 3, w, "cam_t_m2c"))
+
+
+def gt_problems(gt: GTInstance) -> list[str]:
+    """Messages for a scene_gt.json entry whose pose has a non-finite value (the loaders
+    reject it; bop_check also checks that R is a rotation and t in front of the camera)."""
+    return [f"key '{k}' has a non-finite value: {np.asarray(x).ravel().tolist()}"
+            for k, x in (("cam_R_m2c", gt.R), ("cam_t_m2c", gt.t)) if not np.isfinite(x).all()]
+
+
 def load_scene(scene_dir, require_gt: bool = True) -> Scene:
     """Parse ``scene_camera.json``, ``scene_gt.json`` and (when present) ``scene_gt_info.json``.
 
     ``require_gt=False`` accepts scenes without scene_gt.json (test sets with hidden GT).
+    Raises BOPFormatError naming the file, image and key for a value that
+    scene_image_problems or gt_problems rejects (a NaN cam_K, fx <= 0, ...).
     """
     scene_dir = Path(scene_dir)
     if not scene_dir.is_dir():
@@ -291,22 +414,19 @@ def load_scene(scene_dir, require_gt: bool = True) -> Scene:
     images = {}
     for im_id, c in _id_map(read_json(cam_path), cam_path, "image").items():
         w = f"{cam_path}: image '{im_id}'"
-        im = SceneImage(im_id=im_id, K=_numbers(_key(c, "cam_K", w), 9, w, "cam_K").reshape(3, 3),
-                        depth_scale=_number(_key(c, "depth_scale", w), w, "depth_scale"))
-        if "cam_R_w2c" in c or "cam_t_w2c" in c:
-            im.R_w2c = _rotation(_key(c, "cam_R_w2c", w), w, "cam_R_w2c")
-            im.t_w2c = _numbers(_key(c, "cam_t_w2c", w), 3, w, "cam_t_w2c")
-        images[im_id] = im
+        images[im_id] = _parse_scene_image(im_id, c, w)
+        for msg in scene_image_problems(images[im_id]):
+            _fail(w, msg)
 
     gt_path = scene_dir / "scene_gt.json"
     if require_gt or gt_path.exists():
         for im_id, entries in _image_lists(gt_path, images).items():
             for i, e in enumerate(entries):
                 w = f"{gt_path}: image '{im_id}', entry {i}"
-                images[im_id].gts.append(GTInstance(
-                    obj_id=_int(_key(e, "obj_id", w), w, "obj_id"),
-                    R=_rotation(_key(e, "cam_R_m2c", w), w, "cam_R_m2c"),
-                    t=_numbers(_key(e, "cam_t_m2c", w), 3, w, "cam_t_m2c")))
+                gt = _parse_gt(e, w)
+                for msg in gt_problems(gt):
+                    _fail(w, msg)
+                images[im_id].gts.append(gt)
 
     info_path = scene_dir / "scene_gt_info.json"  # optional in several real datasets
     if info_path.exists():
@@ -372,13 +492,23 @@ def iter_instances(dataset_dir, split: str, obj_id: int, min_visib: float = 0.0,
     """(scene_dir, SceneImage, gt_idx, GTInstance) for every GT instance of obj_id in a
     split (load_split: a `val` may be carved from `train`), scene by scene in file order,
     that has a scene_gt_info entry at least min_visib visible; at most `limit`. Raises
-    BOPFormatError naming the split when there is none."""
+    BOPFormatError naming the split when there is none, and naming scene_gt_info.json when
+    a scene has instances of obj_id but no such file (their visibility is unknown)."""
     root, n = Path(dataset_dir), 0
-    for scene in load_split(root, split):
+    scenes = load_split(root, split)
+    for scene in scenes:
+        blind = sum(g.obj_id == obj_id and g.info is None
+                    for im in scene.images.values() for g in im.gts)
+        if blind:
+            _fail(scene.path / "scene_gt_info.json",
+                  f"file not found: {blind} instances of object {obj_id} in scene_gt.json "
+                  f"have no visib_fract / bbox_obj, needed to pick the instances at least "
+                  f"{min_visib:.0%} visible")
+    for scene in scenes:
         sdir = scene.path
         for im in scene.images.values():
             for gt_idx, g in enumerate(im.gts):
-                if g.obj_id != obj_id or g.info is None or g.info.visib_fract < min_visib:
+                if g.obj_id != obj_id or g.info.visib_fract < min_visib:
                     continue
                 if limit is not None and n >= limit:
                     return
@@ -405,13 +535,30 @@ def _read_image(path: Path, flags: int) -> np.ndarray:
     return im
 
 
-def load_image(scene_dir, im_id: int) -> np.ndarray:
-    """(H,W,3) uint8 RGB from ``rgb/XXXXXX.png`` or ``.jpg``."""
+def find_rgb(scene_dir, im_id: int) -> Path:
+    """The path of ``rgb/XXXXXX.png`` (or .jpg / .jpeg); BOPFormatError when none exists."""
     candidates = [rgb_path(scene_dir, im_id, ext) for ext in (".png", ".jpg", ".jpeg")]
     path = next((p for p in candidates if p.exists()), None)
     if path is None:
         _fail(candidates[0].with_suffix(".{png,jpg}"), "file not found")
-    return cv2.cvtColor(_read_image(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return path
+
+
+def size_message(got, want, want_from: str) -> str:
+    """The message for an image of (width, height) `got` where `want` was expected:
+    "image is W x H but camera.json says W' x H'" (want_from names the source)."""
+    return f"image is {got[0]} x {got[1]} but {want_from} says {want[0]} x {want[1]}"
+
+
+def load_image(scene_dir, im_id: int, size=None, size_from: str = "camera.json") -> np.ndarray:
+    """(H,W,3) uint8 RGB from ``rgb/XXXXXX.png`` or ``.jpg``. size=(width, height): the
+    size the image must have (camera.json's, said by size_from); another raises
+    BOPFormatError naming the file and both sizes."""
+    path = find_rgb(scene_dir, im_id)
+    im = cv2.cvtColor(_read_image(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    if size is not None and (im.shape[1], im.shape[0]) != tuple(size):
+        _fail(path, size_message((im.shape[1], im.shape[0]), size, size_from))
+    return im
 
 
 def load_depth(scene_dir, im_id: int, depth_scale: float) -> np.ndarray:

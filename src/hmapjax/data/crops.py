@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -135,12 +136,20 @@ def load_object_frames(dataset_dir, obj_id: int, split: str = "train", max_frame
     rgb (F,H,W,3) float32 in [0,1], mask_visib (F,H,W) bool, bbox (F,4) float32 bbox_obj,
     R (F,3,3), t (F,3), K (F,3,3) float32. Instances less than min_visib visible are
     skipped (nothing to learn from). Raises BOPFormatError naming the folder when the split
-    has none."""
-    rows = [(bop.load_image(sdir, im.im_id)[..., :3].astype(np.float32) / 255,
-             bop.load_mask(sdir, im.im_id, gt_idx, visib=True), g.info.bbox_obj, g.R, g.t,
-             im.K)
-            for sdir, im, gt_idx, g in bop.iter_instances(dataset_dir, split, obj_id,
-                                                          min_visib, max_frames)]
+    has none, and naming the rgb file and both sizes for an image whose size is not
+    camera.json's (without one: not the first frame's)."""
+    root = Path(dataset_dir)
+    cam = bop.load_camera(root) if (root / "camera.json").exists() else None
+    want, source = ((cam.width, cam.height), "camera.json") if cam else (None, "")
+    rows = []
+    for sdir, im, gt_idx, g in bop.iter_instances(root, split, obj_id, min_visib, max_frames):
+        rgb = bop.load_image(sdir, im.im_id, size=want, size_from=source)
+        if want is None:
+            want, source = (rgb.shape[1], rgb.shape[0]), f"the first frame ({sdir.name}, " \
+                                                         f"image {im.im_id})"
+        rows.append((rgb[..., :3].astype(np.float32) / 255,
+                     bop.load_mask(sdir, im.im_id, gt_idx, visib=True), g.info.bbox_obj, g.R,
+                     g.t, im.K))
     names = ("rgb", "mask_visib", "bbox", "R", "t", "K")
     out = {k: np.stack([r[i] for r in rows]) for i, k in enumerate(names)}
     return {k: jnp.asarray(v, jnp.float32 if k != "mask_visib" else bool) for k, v in out.items()}

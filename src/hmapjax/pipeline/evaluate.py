@@ -53,12 +53,24 @@ class Windows:
 def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = 128,
                    scale: float = DEFAULT_SCALE, min_visib: float = 0.1, max_windows=None):
     """Every instance of obj_id in the split at least min_visib visible (BOP19's targets),
-    cut as windows. Raises BOPFormatError naming the split when there is none."""
+    cut as windows. Raises BOPFormatError naming the split when there is none, and naming
+    the rgb file and both sizes for an image whose size is not camera.json's (without a
+    camera.json: not that of the first image cut in its scene)."""
     root = Path(dataset_dir)
     corners = bop.load_models(root / "models", [obj_id])[obj_id].corners
+    cam = bop.load_camera(root) if (root / "camera.json").exists() else None
+    seen = {}  # scene dir -> (width, height, file name) of its first image cut, if no camera.json
     rows = []
     for sdir, im, gi, g in bop.iter_instances(root, split, obj_id, min_visib, max_windows):
-        rgb = bop.load_image(sdir, im.im_id)[..., :3].astype(np.float32) / 255.0
+        if cam is not None:
+            want, want_from = (cam.width, cam.height), "camera.json"
+        elif sdir in seen:
+            want, want_from = seen[sdir][:2], f"an earlier image of the scene ({seen[sdir][2]})"
+        else:
+            want, want_from = None, ""
+        rgb = bop.load_image(sdir, im.im_id, size=want, size_from=want_from)
+        seen.setdefault(sdir, (rgb.shape[1], rgb.shape[0], bop.find_rgb(sdir, im.im_id).name))
+        rgb = rgb[..., :3].astype(np.float32) / 255.0
         w = crop_window(rgb, square_box(g.info.bbox_obj, scale), jnp.asarray(im.K, jnp.float32),
                         size=size)
         rows.append((w["image"], np.asarray(w["A"]), im.K, g.R, g.t, g.info.visib_fract,

@@ -95,7 +95,9 @@ def _objects_in_split(root: Path, split: str) -> list[int]:
 
 def _check_image_sizes(root: Path, split: str) -> None:
     """Each scene's first image against camera.json's size (when there is a camera.json),
-    and its K's principal point against the image: a clear error naming the file."""
+    and its K's principal point against the image: a clear error naming the file before
+    any model loads. Every later image is checked where it is cut into windows
+    (evaluate.oracle_windows, bop.load_image's size)."""
     cam = bop.load_camera(root) if (root / "camera.json").exists() else None
     for scene in bop.load_split(root, split):
         sdir = scene.path
@@ -121,6 +123,8 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
     split; see the module docstring. Methods the run cannot do raise ValueError naming the
     missing stage. timings: also measure stage_timings on the first window."""
     root = Path(dataset_dir)
+    if max_windows is not None and max_windows < 1:
+        raise ValueError(f"max_windows (--max-windows) must be at least 1, got {max_windows}")
     check_dataset(root, split)
     _check_image_sizes(root, split)
     info = bop.load_models_info(root / "models" / "models_info.json")
