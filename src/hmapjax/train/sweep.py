@@ -72,7 +72,13 @@ from flax import nnx
 
 from hmapjax import ckpt
 from hmapjax.train.config import ConfigError, apply_overrides, to_flat_dict
-from hmapjax.train.loop import check_workdir, jsonable, resolve_config, state_maker
+from hmapjax.train.loop import (
+    check_workdir,
+    jsonable,
+    lock_workdir,
+    resolve_config,
+    state_maker,
+)
 from hmapjax.train.steps import TrainState, make_optimizer, make_train_step, step_keys
 from hmapjax.train.tasks import get_task
 
@@ -386,6 +392,7 @@ def run_sweep(base_config, members: list[dict], workdir=None, steps: int | None 
     with contextlib.ExitStack() as stack:
         if workdir is not None:
             Path(workdir).mkdir(parents=True, exist_ok=True)
+            stack.enter_context(lock_workdir(workdir))  # one sweep (or train) at a time
         # task.prepare caches data under a directory: the sweep's, else a temporary one
         prep = Path(workdir) if workdir is not None else Path(stack.enter_context(
             tempfile.TemporaryDirectory(prefix="hmapjax-sweep-")))
