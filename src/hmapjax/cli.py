@@ -18,30 +18,30 @@ def _cmd_info(args):
 
 
 def _cmd_check_bop(args):
-    """Load every file of a BOP dataset that hmapjax reads and print a summary."""
-    from hmapjax.data import bop
+    """Check every file of a BOP dataset that hmapjax reads (data/bop_check.py): a summary,
+    then every problem as `FILE: key ...: message`, then the count; rc 1 on any problem."""
+    from hmapjax.data import bop_check
 
     root = Path(args.dataset)
-    models = bop.load_models(root / args.models)
-    print(f"{root}: {len(models)} models")
-    for m in models.values():
+    rep = bop_check.inspect_dataset(root, models=args.models, splits=args.splits,
+                                    sample=None if args.all_images else bop_check.SAMPLE_IMAGES)
+    print(f"{root}: {len(rep.models)} models")
+    for m in rep.models.values():
         sym = " symmetric" if m.symmetric else ""
         print(f"  obj {m.obj_id:3d}: {len(m.vertices):6d} vertices, diameter {m.diameter:7.1f} mm"
               f"{sym}{'' if m.colors is not None else ', no colours'}")
-    for split in args.splits:
-        note = bop.split_note(root, split)
-        if not (root / split).is_dir() and not note:
+    for split, s in rep.splits.items():
+        if s is None:
             print(f"  split {split}: absent")
             continue
-        n_img, objs = 0, Counter()
-        scenes = bop.load_split(root, split, require_gt=False)
-        for scene in scenes:
-            n_img += len(scene.images)
-            objs.update(g.obj_id for im in scene.images.values() for g in im.gts)
-        print(f"  split {split}: {len(scenes)} scenes, {n_img} images, "
+        objs = Counter(s.objects)
+        print(f"  split {split}: {s.scenes} scenes, {s.images} images, "
               f"instances per object {dict(sorted(objs.items()))}"
-              + (f" ({note})" if note else ""))
-    return 0
+              + (f" ({s.note})" if s.note else ""))
+    for problem in rep.problems:
+        print(problem)
+    print(rep.count_line())
+    return 1 if rep.problems else 0
 
 
 def _cmd_synth(args):
@@ -64,20 +64,28 @@ def _cmd_preview(args):
 
 
 def _cmd_import_mesh(args):
-    from hmapjax.data.bop_write import write_models
-    from hmapjax.data.objects import import_mesh
+    """Add one mesh to a BOP models/ folder; the other models' files stay as they are."""
+    import warnings
 
-    model = import_mesh(args.mesh, args.obj_id, units=args.units)
+    from hmapjax.data.bop_write import add_model, check_new_model
+    from hmapjax.data.objects import MeshImportWarning, import_mesh
+
     models_dir = Path(args.out)
-    existing = {}
-    if (models_dir / "models_info.json").exists():
-        from hmapjax.data import bop
-
-        existing = bop.load_models(models_dir)
-    existing[model.obj_id] = model
-    write_models(models_dir, existing)
-    print(f"{args.mesh} -> {models_dir}/obj_{model.obj_id:06d}.ply: "
-          f"{len(model.vertices)} vertices, diameter {model.diameter:.1f} mm")
+    if not args.replace:  # before the (possibly slow) import; add_model checks again
+        check_new_model(models_dir, args.obj_id)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", MeshImportWarning)
+        model = import_mesh(args.mesh, args.obj_id, units=args.units, report=print)
+    for w in caught:
+        if issubclass(w.category, MeshImportWarning):
+            print(f"hmapjax: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    add_model(models_dir, model, replace=args.replace)
+    sx, sy, sz = (float(x) for x in model.sizes)
+    print(f"{args.mesh} -> {models_dir / f'obj_{model.obj_id:06d}.ply'}: "
+          f"{len(model.vertices)} vertices, box {sx:.1f} x {sy:.1f} x {sz:.1f} mm, "
+          f"diameter {model.diameter:.1f} mm")
     return 0
 
 
@@ -131,11 +139,16 @@ def build_parser():
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("info", help="versions and devices")
     p.set_defaults(fn=_cmd_info)
-    p = sub.add_parser("check-bop", help="load a BOP dataset folder and summarise it; "
-                                         "bad files get an error naming the file and key")
+    p = sub.add_parser("check-bop", help="check a BOP dataset folder as hmapjax reads it and "
+                                         "summarise it: every problem is listed, naming the "
+                                         "file and key (rc 1 when there is one)")
     p.add_argument("dataset", help="dataset root (holds models/, camera.json, test/, ...)")
     p.add_argument("--models", default="models", help="models folder inside the root")
     p.add_argument("--splits", nargs="+", default=["train", "val", "test"])
+    p.add_argument("--all-images", action="store_true",
+                   help="decode every image with its depth and masks (default: 5 per scene, "
+                        "the first, the last and evenly spaced ones; the other files' headers "
+                        "are read for their size)")
     p.set_defaults(fn=_cmd_check_bop)
     from hmapjax.data.presets import PRESETS
 
@@ -164,7 +177,10 @@ def build_parser():
     p.add_argument("mesh")
     p.add_argument("--out", required=True, help="BOP models/ folder to add the model to")
     p.add_argument("--obj-id", type=int, required=True)
-    p.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"])
+    p.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
+                   help="the file's length unit (auto: a box diagonal under 5 is m, else mm)")
+    p.add_argument("--replace", action="store_true",
+                   help="overwrite the model of --obj-id when the folder has one")
     p.set_defaults(fn=_cmd_import_mesh)
     p = sub.add_parser("train", allow_abbrev=False,
                        help="train a config file's task in a workdir (resumable); "
@@ -210,9 +226,13 @@ def main(argv=None):
 
         errors = (BOPFormatError, SynthError, ConfigError)
         if args.command == "train":
-            from hmapjax.train.loop import NonFiniteLossError
+            from hmapjax.train.loop import (
+                CheckpointError,
+                NonFiniteLossError,
+                WorkdirLockedError,
+            )
 
-            errors += (NonFiniteLossError,)
+            errors += (NonFiniteLossError, WorkdirLockedError, CheckpointError)
         if args.command == "eval":  # unknown methods, missing stages or run folders
             errors += (ValueError, FileNotFoundError, KeyError)
         if isinstance(e, errors):

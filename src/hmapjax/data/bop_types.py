@@ -217,23 +217,144 @@ def mask_path(scene_dir, im_id: int, gt_idx: int, visib: bool = True) -> Path:
 # ----------------------------------------------------------------------------- geometry
 
 
+_DIAMETER_CHUNK_PAIRS = 1 << 21
+"""model_diameter measures at most about this many candidate pairs at once (2M pairs: some
+100 MB of indices and differences), which bounds its memory whatever the shape."""
+
+
+def _diameter_directions() -> np.ndarray:
+    """(61,3) unit vectors: a cube's 13 axis and diagonal directions and 48 near-uniform
+    (Fibonacci) ones on a half sphere."""
+    cube = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
+                     [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
+                     [-1, 1, 1]], np.float64)
+    k = np.arange(48) + 0.5
+    z, phi = k / 48.0, np.pi * (1.0 + 5.0**0.5) * k
+    rho = np.sqrt(1.0 - z * z)
+    d = np.concatenate([cube, np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1)])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _flat_hull_points(p: np.ndarray) -> np.ndarray:
+    """model_diameter's candidates among (n,3) points that qhull cannot take in 3-D.
+
+    Fewer than 4 distinct points: all of them. In a plane (an extent along the least
+    principal axis of at most 1e-9 of the largest): the vertices of their 2-D hull in the
+    plane of the other two axes. On a line (two extents that small): the points within 1e-9
+    of its length of either end; with a lateral spread under 1e-9 no other point can reach
+    the ends' distance. Anything else (qhull failing on a solid set): all distinct points,
+    which model_diameter still handles exactly, only slower.
+    """
+    from scipy.spatial import ConvexHull
+
+    p = np.unique(p, axis=0)
+    if len(p) < 4:
+        return p
+    q = p - p.mean(0)
+    c = q @ np.linalg.eigh(q.T @ q)[1]  # coordinates along the axes, ascending variance
+    ext = np.ptp(c, axis=0)
+    tol = 1e-9 * float(ext.max())
+    if ext[0] > tol:
+        return p
+    try:
+        return p[ConvexHull(c[:, 1:]).vertices]
+    except Exception:  # QhullError: on a line
+        if ext[1] > tol:
+            return p
+        t = c[:, 2]
+        return p[(t <= t.min() + tol) | (t >= t.max() - tol)]
+
+
 def model_diameter(vertices) -> float:
     """Exact max pairwise distance (mm) of (V,3) points, as bop_toolkit's calc_pts_diameter.
 
-    The farthest pair always lies on the convex hull, so only hull vertices are compared
-    (in row blocks, to bound memory); without scipy or for a degenerate (flat) hull all
-    points are compared.
-    """
-    p = np.asarray(vertices, np.float64).reshape(-1, 3)
-    try:
-        from scipy.spatial import ConvexHull
+    0.0 for fewer than two points, NaN when a coordinate is not finite. The result is the
+    distance of one actual pair, computed as a brute-force max computes it. Near-linear in
+    practice (150k points on a sphere, all hull vertices and each with a partner nearly as
+    far as the diameter, take 1-2 s where all pairs took minutes), with memory O(points)
+    plus _DIAMETER_CHUNK_PAIRS pairs:
 
-        p = p[ConvexHull(p).vertices]
-    except Exception:  # ImportError, or QhullError for < 4 points or coplanar ones
-        pass
-    # Row blocks of ~1M pairs (~25 MB of differences); rows i.. against every later point.
-    best, block = 0.0, max(1, (1 << 20) // max(len(p), 1))
-    for i in range(0, len(p), block):
-        d = ((p[i:i + block, None, :] - p[None, i:, :]) ** 2).sum(-1)
-        best = max(best, float(d.max(initial=0.0)))
+    1. A lower bound L: the best pair of extreme points along 61 directions, then a few
+       rounds of "the point farthest from either end of the best pair".
+    2. For a centre c with r_i = |p_i - c| <= R and the reflections q_j = 2c - p_j, the
+       parallelogram law gives |p_i - p_j|^2 = 2 r_i^2 + 2 r_j^2 - |p_i - q_j|^2. So both
+       points of a pair that beats L have 2 r^2 + 2 R^2 > L^2 (the others are dropped),
+       and a pair beats L only if |p_i - q_j|^2 < 2 r_i^2 + 2 R^2 - L^2. c is the box
+       centre or the best pair's midpoint, whichever gives the smaller R.
+    3. Of the points left, only convex-hull vertices can be farthest apart: qhull's
+       vertices and the points it calls coplanar are kept (see _flat_hull_points for the
+       sets qhull cannot take: fewer than 4 points, or all in a plane or on a line).
+    4. For each point left, a ball query in a KD-tree of the reflected points finds every
+       partner that could beat L; each such pair is measured, in chunks, and L rises as
+       it goes. The balls' squared radii carry a margin of 1e-8 R (R + |c|), many orders
+       above the rounding of these sums, so no pair is lost to rounding.
+    """
+    from scipy.spatial import ConvexHull, cKDTree
+
+    p = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
+    if not np.isfinite(p).all():
+        return float("nan")
+
+    # 1. A lower bound from extreme points, raised by farthest-point rounds.
+    lo, hi = [], []
+    for d in _diameter_directions():  # one (n,) projection at a time: memory O(n)
+        t = p @ d
+        lo.append(int(t.argmin()))
+        hi.append(int(t.argmax()))
+    dd = ((p[lo] - p[hi]) ** 2).sum(-1)
+    k = int(dd.argmax())
+    a, b, best = int(lo[k]), int(hi[k]), float(dd[k])
+    for _ in range(4):
+        improved = False
+        for s in (a, b):
+            far = ((p - p[s]) ** 2).sum(-1)
+            f = int(far.argmax())
+            if far[f] > best:
+                a, b, best, improved = s, f, float(far[f]), True
+        if not improved:
+            break
+
+    # 2. Drop the points too close to the more central of two centres.
+    centres = [(p.min(0) + p.max(0)) / 2.0, (p[a] + p[b]) / 2.0]
+    r2s = [((p - c) ** 2).sum(-1) for c in centres]
+    i = int(np.argmin([r.max() for r in r2s]))
+    c, r2 = centres[i], r2s[i]
+    R2 = float(r2.max())
+    margin = 1e-8 * np.sqrt(R2) * (np.sqrt(R2) + float(np.abs(c).max()))
+    p = p[2.0 * r2 + 2.0 * R2 - best + margin > 0]
+    if len(p) < 2:
+        return float(np.sqrt(best))
+
+    # 3. Hull vertices only.
+    try:
+        hull = ConvexHull(p)
+        coplanar = np.asarray(hull.coplanar, np.int64).reshape(-1, 3)[:, 0]
+        p = p[np.union1d(hull.vertices, coplanar)]
+    except Exception:  # QhullError: fewer than 4 points, or all in a plane or on a line
+        p = _flat_hull_points(p)
+
+    # 4. Ball queries among the reflections, the likeliest points first.
+    slack = 2.0 * ((p - c) ** 2).sum(-1) + 2.0 * R2  # minus L^2: the ball's squared radius
+    todo = np.argsort(-slack, kind="stable")
+    tree = cKDTree(2.0 * c - p)
+    start, size = 0, max(1, _DIAMETER_CHUNK_PAIRS // len(p))
+    while start < len(todo):
+        chunk = todo[start:start + size]
+        start += len(chunk)
+        rad2 = slack[chunk] - best + margin
+        chunk, rad2 = chunk[rad2 > 0], rad2[rad2 > 0]
+        if len(chunk) == 0:
+            break  # sorted by slack: no later point has a ball either
+        hits = tree.query_ball_point(p[chunk], np.sqrt(rad2), return_sorted=False)
+        counts = np.fromiter(map(len, hits), np.int64, len(hits))
+        total = int(counts.sum())
+        ii = np.repeat(chunk, counts)
+        jj = np.fromiter((j for h in hits for j in h), np.int64, total)
+        for s in range(0, total, _DIAMETER_CHUNK_PAIRS):
+            sl = slice(s, s + _DIAMETER_CHUNK_PAIRS)
+            best = max(best, float(((p[ii[sl]] - p[jj[sl]]) ** 2).sum(-1).max()))
+        # Size the next chunk to find about _DIAMETER_CHUNK_PAIRS pairs.
+        size = int(np.clip(_DIAMETER_CHUNK_PAIRS / max(total / len(chunk), 1.0), 1, 1 << 16))
     return float(np.sqrt(best))

@@ -25,6 +25,7 @@ import numpy as np
 
 from hmapjax.data.bop_types import (
     RESULTS_HEADER,
+    BOPFormatError,
     Camera,
     Model,
     ModelInfo,
@@ -33,6 +34,11 @@ from hmapjax.data.bop_types import (
     TestTarget,
     model_path,
 )
+
+
+class ModelExistsError(BOPFormatError):
+    """add_model: the models/ folder already has this object id (the message names the file)."""
+
 
 # The process umask, read once (os.umask can only be read by setting it), so that replaced
 # files get ordinary permissions instead of mkstemp's 0600.
@@ -159,6 +165,65 @@ def write_models(models_dir, models) -> Path:
     for m in models:
         write_model(models_dir, m)
     return write_models_info(Path(models_dir) / "models_info.json", models)
+
+
+def _models_info_raw(models_dir) -> dict[str, Any]:
+    """``models_dir/models_info.json`` as raw JSON ({} when absent), untouched otherwise."""
+    from hmapjax.data.bop import read_json  # deferred: bop imports this module
+
+    path = Path(models_dir) / "models_info.json"
+    if not path.exists():
+        return {}
+    raw = read_json(path)
+    if not isinstance(raw, dict):
+        raise BOPFormatError(f"{path}: expected a JSON object keyed by object id, got "
+                             f"{type(raw).__name__}")
+    return raw
+
+
+def _same_id(key: str, obj_id: int) -> bool:
+    return key.isdigit() and int(key) == obj_id
+
+
+def check_new_model(models_dir, obj_id: int) -> None:
+    """Raise ModelExistsError when ``models_dir`` already has object ``obj_id``: an entry in
+    its models_info.json or an obj_XXXXXX.ply file. The message names the id and the file."""
+    models_dir = Path(models_dir)
+    where = []
+    if any(_same_id(k, obj_id) for k in _models_info_raw(models_dir)):
+        where.append(str(models_dir / "models_info.json"))
+    ply = model_path(models_dir, obj_id)
+    if ply.exists():
+        where.append(str(ply))
+    if where:
+        raise ModelExistsError(f"object {obj_id} already exists in {' and '.join(where)}; "
+                               "pass --replace (replace=True) to overwrite it")
+
+
+def add_model(models_dir, model: Model, replace: bool = False) -> Path:
+    """Add one model to a BOP ``models/`` folder, leaving every other model's files alone.
+
+    Writes ``obj_XXXXXX.ply`` (write_model), then merges the model's entry into
+    ``models_info.json`` (created when absent): the file is read as raw JSON and only the
+    key ``str(obj_id)`` is set, so every other entry keeps all its keys, unknown ones
+    included; written atomically, after the PLY, so the entry never names a missing mesh.
+    An object that already exists is a ModelExistsError (see check_new_model) unless
+    ``replace``; then only its PLY and entry change (a key like "05" for the same id is
+    replaced by "5"). Returns the models_info.json path.
+    """
+    models_dir = Path(models_dir)
+    if not replace:
+        check_new_model(models_dir, model.obj_id)
+    info = _models_info_raw(models_dir)
+    info = {k: v for k, v in info.items() if not _same_id(k, model.obj_id)}
+    info[str(model.obj_id)] = model.to_json()
+    path = models_dir / "models_info.json"
+    try:  # serialised before anything is written, so a failure leaves the folder as it was
+        text = "".join(_json_lines(info))
+    except ValueError as e:  # NaN or Infinity in the file: not writable as JSON
+        raise BOPFormatError(f"{path}: cannot write it back: {e}") from e
+    write_model(models_dir, model)
+    return atomic_write(path, lambda f: f.write(text.encode("utf-8")))
 
 
 # ----------------------------------------------------------------------------- scenes

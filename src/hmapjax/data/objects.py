@@ -23,6 +23,7 @@ every 180-degree rotation about a box axis.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -31,7 +32,8 @@ import trimesh
 
 from hmapjax.data.bop_types import BOPFormatError, Model
 
-__all__ = ["LIBRARY", "MeshImportError", "import_mesh", "make_mesh", "procedural_models"]
+__all__ = ["LIBRARY", "MeshImportError", "MeshImportWarning", "import_mesh", "make_mesh",
+           "procedural_models"]
 
 # (V,3) float positions in a part's own frame -> (V,3) float RGB in [0, 1].
 ColorFn = Callable[[np.ndarray], np.ndarray]
@@ -43,6 +45,11 @@ GREY = np.array([128, 128, 128], np.uint8)  # import_mesh's colour for uncoloure
 
 class MeshImportError(BOPFormatError):
     """A mesh file is missing, unreadable, or has no surface; the message names the path."""
+
+
+class MeshImportWarning(UserWarning):
+    """import_mesh: the model is imported, but its size or shape looks wrong (the message
+    names the path and what to try)."""
 
 
 # ----------------------------------------------------------------------------- colours
@@ -531,6 +538,27 @@ def procedural_models(names=None) -> dict[int, Model]:
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 AUTO_METRES_BELOW = 5.0  # units="auto": a box diagonal under this is taken as metres
 
+PLAUSIBLE_DIAMETER_MM = (50.0, 3000.0)
+"""units="auto": a diameter outside [50, 3000] mm gets a MeshImportWarning naming the other
+units. The objects this estimator is for are tabletop ones (the procedural library 80-234
+mm, LineMOD about 100-300 mm, YCB-V and T-LESS up to about 500 mm). 50 mm: a file in cm
+reads, as mm, 10x too small, and auto cannot tell it from mm (its diagonal is >= 5 units for
+any object over 5 cm), so a cm file of any object under 50 cm lands below 50 mm and is
+flagged, while only genuine objects under 5 cm are flagged wrongly (it is a warning, not an
+error). 3000 mm: nothing tabletop is 3 m across; a mm reading above it means a finer unit,
+and an auto metres reading above it (a diagonal of 3-5 units) more likely a cm or mm file of
+a 3-5 cm or 3-5 mm object."""
+
+DEGENERATE_ULPS = 4.0
+"""import_mesh's tolerance for "no area" and "flat": delta = DEGENERATE_ULPS float32 epsilons
+(1.2e-7) of the largest |coordinate|. Mesh files mostly store float32, whose rounding moves
+a point off a line by up to about one epsilon of its coordinates, so collinear vertices read
+back give each face an area up to about delta times its longest edge: a mesh none of whose
+faces has more area than that has no surface beyond rounding and is refused (this covers
+exactly zero-area faces too); an axis of the box at most delta long is flat (warned: pairs
+of the 8 box corners coincide). A real surface has faces far wider than delta (5e-7 of the
+coordinates' size)."""
+
 
 def _mesh_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
     """(V,3) uint8 of one mesh: vertex colours, else its texture sampled at the vertices'
@@ -567,24 +595,45 @@ def _scene_meshes(loaded) -> list[trimesh.Trimesh]:
     return []  # PointCloud, Path, ...: no triangles
 
 
+def _units_warning(path, units: str, diameter: float) -> str | None:
+    """The MeshImportWarning text when units="auto" chose ``units`` and the result is
+    ``diameter`` mm, outside PLAUSIBLE_DIAMETER_MM; None inside it."""
+    lo, hi = PLAUSIBLE_DIAMETER_MM
+    if lo <= diameter <= hi:
+        return None
+    others = {u: diameter * _UNITS[u] / _UNITS[units] for u in _UNITS if u != units}
+    fits = [f"--units {u} ({d:.4g} mm)" for u, d in others.items() if lo <= d <= hi]
+    return (f"{path}: units auto -> {units} gives an object {diameter:.4g} mm across, "
+            f"implausibly {'small' if diameter < lo else 'large'} (outside {lo:g}-{hi:g} "
+            "mm); " + (f"if the file is in other units, pass {' or '.join(fits)}" if fits
+                       else "no other unit puts it in that range; check the file"))
+
+
 def import_mesh(path, obj_id: int, units: str = "auto", symmetries_continuous=(),
-                symmetries_discrete=None) -> Model:
-    """Any mesh file trimesh reads (.ply, .obj, .stl, .glb, ...) as a :class:`Model` (write it
-    with ``bop_write.write_models``).
+                symmetries_discrete=None, report: Callable[[str], None] | None = None) -> Model:
+    """Any mesh file trimesh reads (.ply, .obj, .stl, .glb, ...) as a :class:`Model` (add it
+    to a models/ folder with ``bop_write.add_model``).
 
     - A scene's meshes are concatenated, each moved by its node transform.
     - ``units`` is the file's length unit, one of "mm", "cm", "m" or "auto". "auto": a
       bounding-box diagonal under AUTO_METRES_BELOW (5) units means metres (no object of
-      interest is under 5 mm), anything else mm; pass "cm" explicitly, it cannot be guessed.
+      interest is under 5 mm), anything else mm; cm cannot be told from mm, so when the
+      result is outside PLAUSIBLE_DIAMETER_MM a MeshImportWarning names the units that
+      would put it inside (``--units cm`` ...). ``report``, when given, is called with one
+      line saying which unit was used and why, e.g. "units auto -> m (box diagonal 0.21 < 5)".
     - The model is recentred: the origin moves to the centre of its axis-aligned box (a
       BOP model, already in mm and near-centred, moves by its box-centre offset only).
       ``symmetries_continuous`` ({"axis", "offset"} dicts, offset mm) and
       ``symmetries_discrete`` ((K,4,4), translation mm) are in that recentred frame.
     - Colours: vertex colours, else the texture sampled at each vertex (per-UV vertices are
       kept), else face colours averaged onto vertices, else a neutral grey (128).
+    - A flat mesh (a box size of rounding only, see DEGENERATE_ULPS) gets a
+      MeshImportWarning.
 
     Raises MeshImportError (a BOPFormatError) naming the path: missing file, a file trimesh
-    cannot read, no vertices, no faces, non-finite vertices.
+    cannot read, no vertices, no faces, faces naming missing vertices, non-finite vertices,
+    all vertices at one point, no face area beyond rounding (see DEGENERATE_ULPS: all faces
+    degenerate, e.g. collinear vertices).
     """
     path = Path(path)
     if units not in ("auto", *_UNITS):
@@ -609,16 +658,44 @@ def import_mesh(path, obj_id: int, units: str = "auto", symmetries_continuous=()
     verts, faces, colors, offset = [], [], [], 0
     for m in meshes:
         c = _mesh_colors(m)
+        f = np.asarray(m.faces, np.int64)
+        bad = f[(f < 0) | (f >= len(m.vertices))]
+        if len(bad):
+            raise MeshImportError(f"{path}: a face names vertex {int(bad[0])}, which does "
+                                  f"not exist ({len(m.vertices)} vertices)")
         verts.append(np.asarray(m.vertices, np.float64))
-        faces.append(np.asarray(m.faces, np.int64) + offset)
+        faces.append(f + offset)
         colors.append(np.broadcast_to(GREY, (len(m.vertices), 3)) if c is None else c)
         offset += len(m.vertices)
-    v = np.concatenate(verts)
+    v, f = np.concatenate(verts), np.concatenate(faces)
     if not np.isfinite(v).all():
         raise MeshImportError(f"{path}: the mesh has non-finite vertex coordinates")
-    if units == "auto":
-        diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    extent = v.max(0) - v.min(0)
+    diag = float(np.linalg.norm(extent))
+    if diag == 0.0:
+        raise MeshImportError(f"{path}: degenerate mesh: all {len(v)} vertices are at one "
+                              "point")
+    delta = DEGENERATE_ULPS * float(np.finfo(np.float32).eps) * float(np.abs(v).max())
+    e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    longest = np.linalg.norm(np.stack([e1, e2, e2 - e1]), axis=-1).max(0)
+    if not np.any(area > delta * longest):
+        raise MeshImportError(f"{path}: degenerate mesh: none of its {len(f)} faces has an "
+                              f"area (total {area.sum():.3g} for a box diagonal of "
+                              f"{diag:.4g}; collinear vertices?)")
+    flat = [a for a, e in zip("xyz", extent, strict=True) if e <= delta]
+    if flat:
+        warnings.warn(f"{path}: the mesh is flat (box size 0 in {', '.join(flat)}): pairs of "
+                      "its 8 box corners coincide", MeshImportWarning, stacklevel=2)
+    auto = units == "auto"
+    if auto:
         units = "m" if diag < AUTO_METRES_BELOW else "mm"
+        how = (f"units auto -> {units} (box diagonal {diag:.4g} "
+               f"{'<' if units == 'm' else '>='} {AUTO_METRES_BELOW:g})")
+    else:
+        how = f"units {units} (given)"
+    if report is not None:
+        report(how)
     v = v * _UNITS[units]
     v = v - (v.min(0) + v.max(0)) / 2.0
 
@@ -629,4 +706,8 @@ def import_mesh(path, obj_id: int, units: str = "auto", symmetries_continuous=()
     if symmetries_discrete is not None:
         info["symmetries_discrete"] = np.asarray(symmetries_discrete, np.float64).reshape(
             -1, 4, 4)
-    return Model.from_mesh(obj_id, v, np.concatenate(faces), np.concatenate(colors), **info)
+    model = Model.from_mesh(obj_id, v, f, np.concatenate(colors), **info)
+    warning = _units_warning(path, units, model.diameter) if auto else None
+    if warning:
+        warnings.warn(warning, MeshImportWarning, stacklevel=2)
+    return model
