@@ -11,7 +11,8 @@
    (pipeline/grouping_data.py) and trains the PG on them (experiments/pg.py:demo) in
    OUT/grouping, scored on the val split's oracle windows (a second cache);
 4. trains CorrNet and CorrNet w/o CC on synthetic correspondence sets
-   (experiments/corrnet.py:cc-small / nocc-small) in OUT/corrnet and OUT/corrnet_nocc;
+   (experiments/corrnet.py:cc-small / nocc-small) of the object's box in
+   OUT/corrnet/obj_000002 and OUT/corrnet_nocc/obj_000002;
 5. evaluates every method on the test split's oracle windows (`hmapjax eval`; test is
    touched here only) into OUT/eval/lmo-tiny-test/ and prints the table and the verdict:
    DeepHMap (max + RANSAC) against DeepHMap++ (PG + CorrNet), the margin in windows with a
@@ -96,8 +97,9 @@ def stage_table(out: Path, stage1: Path) -> str:
     """Each learned stage scored on held-out data, from the runs' last evaluations: stage
     1 and the PG on the val split's oracle windows (windows like the test ones), CorrNet
     on synthetic pools."""
-    s1, pg, cc, free = (_last_eval(w) for w in (stage1, out / "grouping", out / "corrnet",
-                                                  out / "corrnet_nocc"))
+    s1, pg, cc, free = (_last_eval(w) for w in (
+        stage1, out / "grouping", out / "corrnet" / f"obj_{OBJ_ID:06d}",
+        out / "corrnet_nocc" / f"obj_{OBJ_ID:06d}"))
 
     def val(ev, key, fmt):
         return "n/a" if ev.get(key) is None else fmt.format(ev[key])
@@ -124,7 +126,6 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     existing lmo-tiny-like BOP folder (with train, val and test) to use instead of
     generating OUT/lmo-tiny. stage1_steps: stage 1's steps instead of heatmap.py:demo's
     (a new OUT then: a finished run's schedule length is part of its config)."""
-    from hmapjax.data.bop import load_models_info
     from hmapjax.data.heatmap_cache import read_manifest
     from hmapjax.data.scenes import synthesize
     from hmapjax.pipeline import harness, report
@@ -143,9 +144,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
         data = Path(dataset)
         log(f"[1/5] dataset {data}")
     times["data"] = time.perf_counter() - t_all
-    info = load_models_info(data / "models" / "models_info.json")[OBJ_ID]
-    box = [f"--config.corrnet.mins={tuple(float(x) for x in info.mins)}",
-           f"--config.corrnet.sizes={tuple(float(x) for x in info.sizes)}"]
+    box = [f"--config.corrnet.obj_id={OBJ_ID}", f"--config.corrnet.dataset={data}"]
 
     s1 = out / "stage1" / f"obj_{OBJ_ID:06d}"
     log(f"[2/5] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
@@ -182,11 +181,12 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     log("[4/5] stage 3 (CorrNet, with and without correlation constraints)")
     t = time.perf_counter()
     cn = box if quick else box + CORRNET_DEMO
-    _train("corrnet.py:test" if quick else "corrnet.py:cc-small", cn, out / "corrnet", log,
-           quick)
+    obj = f"obj_{OBJ_ID:06d}"
+    _train("corrnet.py:test" if quick else "corrnet.py:cc-small", cn, out / "corrnet" / obj,
+           log, quick)
     _train("corrnet.py:test" if quick else "corrnet.py:nocc-small",
            cn + (["--config.corrnet.correlation=False"] if quick else []),
-           out / "corrnet_nocc", log, quick)
+           out / "corrnet_nocc" / obj, log, quick)
 
     times["stage 3"] = time.perf_counter() - t
     log("[5/5] evaluation on the test split (oracle windows)")

@@ -1,6 +1,7 @@
 """The back-end as one function (pipeline/backend.py) on exact inputs: Gaussian target
 heatmaps of a known pose must give that pose back through every grouping and baseline
-scorer, and a degenerate window an invalid flag, not NaN."""
+scorer (the one RANSAC baseline too, in either pixel frame), and a degenerate window an
+invalid flag, not NaN."""
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +14,7 @@ from hmapjax.data.heatmaps import corner_heatmaps
 from hmapjax.data.windows import square_box, window_affine
 from hmapjax.models import corrnet, grouping
 from hmapjax.pipeline import backend as be
+from hmapjax.pipeline import baselines
 from hmapjax.pipeline.stage1 import to_backend_size
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
@@ -58,18 +60,58 @@ def nets():
     return {"pg": pg, "corrnet": cn, "corrnet_nocc": cn}
 
 
-@pytest.mark.parametrize("method, tol_px", [("max-dlt", 1.0), ("deephmap", 5.0),
-                                            ("pg-ransac", 5.0)])
+@pytest.mark.parametrize("method, tol_px", [("max-dlt", 1.0), ("deephmap", 1.0),
+                                            ("pg-ransac", 1.0)])
 def test_target_heatmaps_give_the_pose_back(windows, nets, method, tol_px):
     # One local max per channel: max and any PG (snapped to it) select the pixel nearest
     # the true corner; the pool is uniform in the disc around it, so the DLT on all of it
-    # is unbiased (< 1 px), while RANSAC's consensus is flat across the disc and drifts
-    # by a few px (baselines.RANSAC_REPROJ_PX): within the 5 px of the 2-D metric.
+    # is unbiased (< 1 px), and so is RANSAC: its threshold (the POI radius) takes a whole
+    # cluster in, and its LM refit drains the flat consensus (baselines.RANSAC_REPROJ_PX).
     out = be.run_backend(jax.random.PRNGKey(0), windows["hm"], windows["A"], windows["K"],
                          windows["corners"], method, **nets)
     assert out["ok"].all()
     assert np.all(_corner_err(out["R"], out["t"], windows) < tol_px)
     assert out["selection"]["valid"].all()
+
+
+def _project_np(xyz, R, t, K):
+    x = np.einsum("...ij,...nj->...ni", R, xyz) + t[..., None, :]
+    uv = np.einsum("...ij,...nj->...ni", K, x)
+    return uv[..., :2] / uv[..., 2:]
+
+
+def test_the_ransac_baseline_on_an_exact_pool_with_outliers_in_either_frame(windows, nets):
+    """baselines.ransac_pnp (RANSAC_DEFINITION) on the pool the back-end builds from the
+    max grouping of target heatmaps, 20% of its slots replaced by points uniform in the
+    window: within a pixel of the true pose (mean box-corner error, image px; measured
+    0.34-0.60), and the same pool given in image px with the image's K (the threshold
+    converted by the window's scale) gives the same pose and inliers as in window px with
+    the window's K = A K."""
+    w = windows
+    pool = be.run_backend(jax.random.PRNGKey(0), w["hm"], w["A"], w["K"], w["corners"],
+                          "deephmap", **nets)["pool"]  # the compiled program of the test above
+    valid, xyz = pool["valid"], pool["xyz"].astype(np.float64)
+    assert valid.all()  # 8 x 60 pixels above the 0.1 floor within 10 px of each peak
+    rng = np.random.default_rng(1)
+    out = rng.uniform(size=valid.shape) < 0.2
+    uv_w = np.where(out[..., None], rng.uniform(0, 128, valid.shape + (2,)),
+                    pool["uv"].astype(np.float64))
+    A_inv = np.linalg.inv(w["A"])
+    uv_i = np.einsum("wij,wnj->wni", A_inv[:, :2, :2], uv_w) + A_inv[:, None, :2, 2]
+    px = 1.0 / np.sqrt(np.linalg.det(w["A"][:, :2, :2]))  # image px per window px
+    np.testing.assert_allclose(baselines.image_px_per_window_px(w["A"]), px, rtol=1e-6)
+
+    Rw, tw, okw, inl_w = baselines.ransac_pnp(uv_w, xyz, valid, w["A"] @ w["K"])
+    Ri, ti, oki, inl_i = baselines.ransac_pnp(uv_i, xyz, valid, w["K"], px)
+    assert okw.all() and oki.all()
+    gt = _project_np(w["corners"], w["R"], w["t"], w["K"])
+    err = np.linalg.norm(_project_np(w["corners"], Rw, tw, w["K"]) - gt, axis=-1).mean(-1)
+    assert np.all(err < 1.0), err
+    # RANSAC drops the outliers (those that fell near a corner's projection aside)
+    assert np.mean(inl_w[out]) < 0.1 and np.mean(inl_w[~out]) > 0.9
+    np.testing.assert_array_equal(inl_w, inl_i)
+    np.testing.assert_allclose(_project_np(w["corners"], Ri, ti, w["K"]),
+                               _project_np(w["corners"], Rw, tw, w["K"]), atol=1e-3)
 
 
 def test_untrained_corrnet_runs_and_every_method_is_finite(windows, nets):
@@ -146,3 +188,39 @@ def test_a_pose_outside_its_window_or_behind_the_camera_is_not_valid(windows):
         "20x farther": False, "nan": False}
     assert np.asarray(be.plausible_pose(w["R"], w["t"], w["A"], w["K"],
                                         np.broadcast_to(w["corners"], (3, 8, 3)), S)).all()
+
+
+def test_corrnet_scoring_in_the_image_frame_with_true_labels_gives_the_pose(windows):
+    """The back-end's CorrNet path (pool -> image-frame correspondences -> corrnet_pose with
+    the image's K) with known-good weights: one corner's cluster moved 25 px (a wrong peak);
+    the true inlier labels as weights give the pose to within a pixel, uniform weights do
+    not (so the labels, not the pool, make the pose)."""
+    from hmapjax.pipeline import hypotheses
+
+    w = windows
+    corners = jnp.asarray(w["corners"], jnp.float32)
+    uv_true = np.asarray(geometry.project(corners, jnp.asarray(w["R"]), jnp.asarray(w["t"]),
+                                          jnp.asarray(w["K"])))  # (3,8,2) image px
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    hm = jnp.asarray(w["hm"])
+    peaks = grouping.max_select(hm)["uv"]
+    pool = jax.vmap(lambda k, h, p: hypotheses.hypothesis_pool(k, h, p))(keys, hm, peaks)
+    corr = hypotheses.pool_correspondences(pool, jnp.asarray(w["A"], jnp.float32),
+                                           jnp.broadcast_to(corners, (3, 8, 3)))
+    channel = np.asarray(pool["corner"][0])
+    uv = np.asarray(corr["uv_image"]).copy()
+    uv[:, channel == 3, 0] += 25.0  # corner 3: its cluster at a wrong peak
+    valid = np.asarray(corr["valid"])
+    labels = (np.linalg.norm(uv - uv_true[:, channel], axis=-1) < 13.0) & valid
+    assert labels.sum() / valid.sum() == pytest.approx(7 / 8)  # the moved cluster out
+    pose = jax.jit(corrnet.corrnet_pose)
+    K = jnp.asarray(w["K"], jnp.float32)
+
+    def err(weights):
+        R, t, ok = pose(jnp.asarray(weights, jnp.float32), jnp.asarray(uv), corr["xyz"],
+                        corr["valid"], K)
+        assert np.asarray(ok).all()
+        return _corner_err(np.asarray(R), np.asarray(t), w)
+
+    assert err(labels).max() < 1.0
+    assert err(valid).min() > 3.0

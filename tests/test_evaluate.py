@@ -3,7 +3,8 @@
 With the target heatmaps themselves (an upper bound that checks the plumbing: windows,
 window <-> image maps, peaks, PnP, metrics) every pose must be right; damaged heatmaps
 must fail the way each baseline is known to: max + PnP needs 6 peaks and follows an
-outlier peak, RANSAC does not.
+outlier peak, DeepHMap's max + RANSAC (the harness's, baselines.RANSAC_DEFINITION) does
+not.
 """
 
 import jax.numpy as jnp
@@ -54,7 +55,7 @@ def test_target_heatmaps_give_exact_poses(case):
     # geometry.solve_pnp and OpenCV ITERATIVE agree on the same 8 points.
     ok = inside & np.isfinite(r["t_cv"][:, 0])
     np.testing.assert_allclose(r["t"][ok], r["t_cv"][ok], atol=2.0)
-    rs = ev.ransac_pnp_pool(hm, win, model.corners)
+    rs = ev.deephmap_ransac(hm, win, model.corners)
     s2 = ev.pose_scores(rs["R"], rs["t"], rs["valid"], win, model)
     assert s2["acc_proj2d_5px"] >= np.mean(inside)
 
@@ -65,7 +66,7 @@ def test_baselines_fail_as_expected_on_damaged_heatmaps(case):
     uv[:, 3] += 25.0  # one corner's peak in a wrong place (a false projection selection)
     hm = _targets(uv)
     bad = ev.pose_scores(*_unpack(ev.max_pnp(hm, win, model.corners)), win, model)
-    good = ev.pose_scores(*_unpack(ev.ransac_pnp_pool(hm, win, model.corners)), win, model)
+    good = ev.pose_scores(*_unpack(ev.deephmap_ransac(hm, win, model.corners)), win, model)
     assert np.median(good["proj2d_px"]) < np.median(bad["proj2d_px"])
     blank = _targets(win.uv)
     blank[..., :3] = 0.0  # three occluded corners: 5 peaks are too few for max + PnP

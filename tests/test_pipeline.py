@@ -18,6 +18,7 @@ from hmapjax import cli
 from hmapjax.data import bop
 from hmapjax.data.bop_write import write_camera, write_image, write_scene
 from hmapjax.pipeline.backend import METHODS
+from hmapjax.pipeline.baselines import RANSAC_DEFINITION
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -61,12 +62,13 @@ def test_demo_chain_writes_every_artefact(demo_run, lmo_tiny):
     assert "DeepHMap" in s["verdict"]
     table = (ev / "results.md").read_text()
     assert all(m.label in table for m in METHODS.values())
+    assert RANSAC_DEFINITION in table.splitlines() and s["definitions"] == [RANSAC_DEFINITION]
     runtime = (ev / "runtime.md").read_text()
     assert "heatmaps (64 patches)" in runtime and "CorrNet + pose" in runtime
     # Each stage's own held-out score, as its run logged it (here: the 6-step test runs).
     stages = [x for x in (ev / "stages.md").read_text().splitlines()
               if x.startswith("| 3: CorrNet |")]
-    logged = (out / "corrnet" / "log.jsonl").read_text().splitlines()
+    logged = (out / "corrnet" / "obj_000002" / "log.jsonl").read_text().splitlines()
     last = [json.loads(x)["eval"] for x in logged if '"eval"' in x][-1]
     assert len(stages) == 1 and f"RANSAC {100 * last['ransac_proj2d_5px']:.1f}%" in stages[0]
 
@@ -176,3 +178,160 @@ def test_sliding_window_search_stays_in_the_frame(demo_run, lmo_tiny):
     assert np.isfinite(score)
     out = est.predict(rgb, im.K, [2], methods=["max-dlt"])
     assert np.isfinite(out[2]["max-dlt"]["t"]).all()
+
+
+def test_a_corrnet_serves_its_own_objects_box_only(demo_run, lmo_tiny, tmp_path):
+    from hmapjax.pipeline.estimator import Estimator
+
+    out, _ = demo_run
+    info = bop.load_models_info(lmo_tiny / "models" / "models_info.json")
+    # the task took the box from the dataset (no hand-copied numbers) and recorded it
+    cfg = json.loads((out / "corrnet" / "obj_000002" / "config.json").read_text())["corrnet"]
+    assert cfg["obj_id"] == 2 and cfg["dataset"] == str(lmo_tiny)
+    np.testing.assert_array_equal(cfg["mins"], info[2].mins)
+    np.testing.assert_array_equal(cfg["sizes"], info[2].sizes)
+    est = Estimator.from_run(out, models_info=info)
+    assert sorted(est.corrnet) == sorted(est.corrnet_nocc) == [2]
+    assert "deephmappp" in est.available_methods
+    # data whose object 2 has another box: the CorrNet trained for object 2 is refused
+    other = dict(info)
+    other[2] = dataclasses.replace(info[2], sizes=info[2].sizes + 10.0)
+    with pytest.raises(ValueError, match=r"a CorrNet of object 2's box \(mins .*\), but "
+                                         r"object 2 of the data has the box \(mins"):
+        Estimator.from_run(out, models_info=other)
+    # a run from before the layout (one corrnet/ workdir, a hand-set box, no obj_id) serves
+    # the objects whose box is its box: none here, and asking for it names both boxes
+    old = tmp_path / "old"
+    shutil.copytree(out / "stage1", old / "stage1", symlinks=True)
+    for name in ("corrnet", "corrnet_nocc"):
+        shutil.copytree(out / name / "obj_000002", old / name)
+        c = json.loads((old / name / "config.json").read_text())
+        c["corrnet"].pop("obj_id")
+        c["corrnet"].pop("dataset")
+        (old / name / "config.json").write_text(json.dumps(c))
+    assert sorted(Estimator.from_run(old, models_info=info).corrnet) == [2]
+    est = Estimator.from_run(old, models_info=other)
+    assert est.corrnet == {} and "max-corrnet" not in est.available_methods
+    with pytest.raises(ValueError, match=r"'max-corrnet' needs a corrnet of object 2's box "
+                                         r"\(mins .* mm\); the run's corrnet boxes: .*old/"
+                                         r"corrnet: \(mins"):
+        est.nets(2, "max-corrnet")
+
+
+# -- the BOP files re-scored from the files alone (no hmapjax code below this line's reader)
+
+def _bop_gt(root: Path, split: str, obj_id: int, min_visib: float = 0.1) -> dict:
+    """(scene_id, im_id) -> (R, t mm, K) of every GT instance of obj_id at least min_visib
+    visible (BOP19's targets), read with json from scene_gt / _gt_info / _camera.json."""
+    out = {}
+    for sdir in sorted(p for p in (root / split).iterdir() if p.name.isdigit()):
+        gts, infos, cams = (json.loads((sdir / f"scene_{n}.json").read_text())
+                            for n in ("gt", "gt_info", "camera"))
+        for im, rows in gts.items():
+            for g, info in zip(rows, infos[im], strict=True):
+                if g["obj_id"] == obj_id and info["visib_fract"] >= min_visib:
+                    key = (int(sdir.name), int(im))
+                    assert key not in out, f"{key}: two instances of {obj_id}, ambiguous"
+                    out[key] = (np.reshape(g["cam_R_m2c"], (3, 3)), np.asarray(g["cam_t_m2c"]),
+                                np.reshape(cams[im]["cam_K"], (3, 3)))
+    return out
+
+
+def _bop_rows(path: Path) -> dict:
+    """(scene_id, im_id, obj_id) -> (R, t) of a BOP results CSV, read with csv."""
+    out = {}
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            key = (int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]))
+            assert key not in out, f"{path.name}: two estimates for {key}"
+            out[key] = (np.reshape([float(x) for x in r["R"].split()], (3, 3)),
+                        np.array([float(x) for x in r["t"].split()]))
+    return out
+
+
+def _rescore(root: Path, split: str, csv_path: Path, obj_id: int):
+    """(windows, 2-D projection 5 px, ADD(-S) 0.1 d) of one object from the files: the
+    mesh's vertices (trimesh), models_info's diameter and symmetries (ADI, the mean
+    nearest-neighbour distance, for a symmetric object), a missing estimate wrong."""
+    import trimesh
+
+    info = json.loads((root / "models" / "models_info.json").read_text())[str(obj_id)]
+    pts = np.asarray(trimesh.load(root / "models" / f"obj_{obj_id:06d}.ply", process=False)
+                     .vertices, np.float64)
+    symmetric = bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+    gt, est = _bop_gt(root, split, obj_id), _bop_rows(csv_path)
+    assert {k[:2] for k in est if k[2] == obj_id} <= set(gt)  # no estimate without a target
+    n2d = n3d = 0
+    for (sid, im), (Rg, tg, K) in gt.items():
+        if (sid, im, obj_id) not in est:
+            continue
+        Re, te = est[(sid, im, obj_id)]
+        xe, xg = pts @ Re.T + te, pts @ Rg.T + tg
+        ue, ug = xe @ K.T, xg @ K.T
+        p2d = np.linalg.norm(ue[:, :2] / ue[:, 2:] - ug[:, :2] / ug[:, 2:], axis=-1).mean()
+        if symmetric:
+            e3d = np.linalg.norm(xg[:, None] - xe[None], axis=-1).min(1).mean()
+        else:
+            e3d = np.linalg.norm(xe - xg, axis=-1).mean()
+        n2d += p2d < 5.0
+        n3d += e3d < 0.1 * info["diameter"]
+    return len(gt), n2d, n3d
+
+
+def _assert_results_csv_rescored(eval_dir: Path, root: Path, split: str, obj_id: int):
+    rows = list(csv.DictReader(open(eval_dir / "results.csv", newline="")))
+    assert rows
+    counts = {}
+    for r in rows:
+        name = f"{r['method']}_{eval_dir.name}.csv"
+        n, k2d, k3d = _rescore(root, split, eval_dir / name, obj_id)
+        assert int(r["windows"]) == n, r
+        assert float(r["proj2d_5px"]) == pytest.approx(k2d / n, abs=1e-12), r
+        assert float(r["add_0.1d"]) == pytest.approx(k3d / n, abs=1e-12), r
+        counts[r["method"]] = (k2d, k3d)
+    return counts
+
+
+def test_bop_results_rescored_from_the_files_match_results_csv(demo_run, lmo_tiny, tmp_path,
+                                                               monkeypatch):
+    """The harness's results.csv against an independent reading of what it wrote (its BOP
+    CSVs) and of the dataset: first the demo's own evaluation (6-step stages: ~0%), then
+    one whose stage 1 is replaced by target heatmaps of the GT corners, some damaged
+    (a corner's peak 25 px off, a blank window), so the percentages are neither 0 nor 100
+    and differ by method."""
+    from hmapjax.data.heatmaps import corner_heatmaps
+    from hmapjax.pipeline import harness, report
+    from hmapjax.pipeline.estimator import Estimator
+    from hmapjax.pipeline.evaluate import oracle_windows
+    from hmapjax.pipeline.stage1 import to_backend_size
+
+    run, _ = demo_run
+    (ev_dir,) = (run / "eval").iterdir()
+    assert _assert_results_csv_rescored(ev_dir, lmo_tiny, "test", 2)
+
+    made = {}
+
+    def targets(self, obj_id, windows, A, n_patches=None):  # stage 1's size: the windows'
+        if not made:
+            size = windows.shape[1]
+            made["win"] = win = oracle_windows(lmo_tiny, obj_id, "test", size=size)
+            uv = win.uv.copy()
+            uv[::2, 3] += 25.0  # every other window: corner 3's peak in the wrong place
+            made["hm"] = np.array(corner_heatmaps(np.asarray(uv, np.float32), size)["heatmaps"])
+            made["hm"][1] = 0.0  # no corner found: no estimate, counted wrong
+        win, A = made["win"], np.asarray(A)
+        idx = [int(np.argmin(np.abs(win.A - a).sum((1, 2)))) for a in A]
+        assert np.allclose(win.A[idx], A, atol=1e-4)
+        return to_backend_size(made["hm"][idx], A.astype(np.float32))
+
+    monkeypatch.setattr(Estimator, "heatmaps", targets)
+    with pytest.warns(UserWarning, match="have no stage-1 model"):
+        ev = harness.evaluate(run, lmo_tiny, "test", methods=["deephmap", "max-dlt"],
+                              progress=False, timings=False)
+    out = tmp_path / report.bop_name(ev)
+    report.write_results(ev, out)
+    counts = _assert_results_csv_rescored(out, lmo_tiny, "test", 2)
+    n = len(made["win"].ids)
+    # RANSAC rejects the wrong peak's cluster, PnP on the 8 peaks follows it; both lose the
+    # blank window
+    assert 0 < counts["max-dlt"][0] < counts["deephmap"][0] == n - 1, counts

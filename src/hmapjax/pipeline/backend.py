@@ -228,9 +228,10 @@ def run_backend(key, heatmaps, A, K, corners, method: str, *, pg: Net | None = N
                                   jnp.asarray(K, jnp.float32), corners, m.grouping,
                                   m.scoring if m.scoring in ("ransac", "dlt") else "corrnet",
                                   config, pg if m.grouping == "pg" else None, net))
-    if m.scoring == "ransac":
+    if m.scoring == "ransac":  # baselines.RANSAC_DEFINITION: window px, the window's K
         p = out["pool"]
-        R, t, ok, _ = ransac_pnp(p["uv_image"], p["xyz"], p["valid"], np.asarray(K))
+        R, t, ok, _ = ransac_pnp(p["uv"], p["xyz"], p["valid"],
+                                 np.asarray(A, np.float64) @ np.asarray(K, np.float64))
         ok = ok & np.asarray(_plausible(R, t, A, K, corners, heatmaps.shape[1]))
         out.update(R=R, t=t, ok=ok)
     return out

@@ -6,11 +6,17 @@
 
 A run folder holds one train workdir per stage (train/loop.py), found by the task in its
 config.json: `stage1/obj_XXXXXX/` (task heatmap, one per object, sec. 3.4), `grouping/`
-(task grouping: PG), `corrnet/` and `corrnet_nocc/` (task corrnet, with and without
-correlation constraints). Any stage may be missing; `available_methods` says which
-back-end methods (pipeline.backend.METHODS) the loaded stages can run, and
-`missing_stages` what is absent. Each stage is restored from its latest checkpoint (every
-config ends its schedule there).
+(task grouping: PG), `corrnet/obj_XXXXXX/` and `corrnet_nocc/obj_XXXXXX/` (task corrnet,
+with and without correlation constraints, one per object box). A CorrNet learns one 3-D
+box (config corrnet.mins / sizes, from its object's models_info entry), so it serves the
+objects whose box that is (BOX_TOL_MM): one trained for object 2 is never applied to
+object 3; asking for it is a ValueError naming both boxes. (Runs from before the per-object
+layout, a single `corrnet/` workdir with a hand-set box, serve the objects whose box
+matches theirs.) Any stage may be missing; `available_methods` says which back-end
+methods (pipeline.backend.METHODS) the loaded stages can run for every stage-1 object,
+`methods_for_object` for one, and `missing_stages` what is absent. Each stage is restored
+from its newest checkpoint that restores (every config ends its schedule there; a damaged
+one is skipped with a warning).
 
 Windows (sec. 3.1): a given box (e.g. the GT bbox_obj in oracle mode; every report must
 say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; without a
@@ -39,6 +45,9 @@ from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 
 STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
                "corrnet_nocc": "corrnet"}
+BOX_TOL_MM = 0.01
+"""A CorrNet serves an object when its box's mins and sizes equal the object's within this
+(mm): the values are copied from models_info.json, so they agree to rounding."""
 SEARCH_DEPTHS_MM = (600.0, 850.0, 1150.0)
 """Sliding-window search: object depths whose window sizes are tried (LineMOD's range)."""
 SEARCH_PATCHES = 16
@@ -66,18 +75,20 @@ class Estimator:
     stage1: dict[int, Stage1]
     models_info: dict[int, bop.ModelInfo]
     pg: be.Net | None = None
-    corrnet: be.Net | None = None
-    corrnet_nocc: be.Net | None = None
+    corrnet: dict[int, be.Net] = field(default_factory=dict)  # obj_id -> CorrNet of its box
+    corrnet_nocc: dict[int, be.Net] = field(default_factory=dict)
     config: be.BackendConfig = field(default_factory=be.BackendConfig)
     sources: dict = field(default_factory=dict)  # stage -> "workdir @ step"
+    boxes: dict = field(default_factory=dict)  # "corrnet" / "corrnet_nocc" -> [(wd, box)]
 
     # -- loading ----------------------------------------------------------------------------
     @classmethod
     def from_workdirs(cls, stage1, grouping=None, corrnet=None, corrnet_nocc=None,
                       models_info=None, config: be.BackendConfig | None = None) -> Estimator:
         """Restore the stages from their train workdirs. stage1: {obj_id: workdir}, or one
-        workdir (its config's heatmap.obj_id). models_info: {obj_id: ModelInfo} of the data
-        to run on (default: the models of each stage-1 run's own dataset)."""
+        workdir (its config's heatmap.obj_id); corrnet / corrnet_nocc: a workdir or a list
+        of them (one per object box). models_info: {obj_id: ModelInfo} of the data to run
+        on (default: the models of each stage-1 run's own dataset)."""
         if not isinstance(stage1, dict):
             cfg = _read_config(stage1)
             stage1 = {int(cfg["heatmap"]["obj_id"]): stage1}
@@ -92,16 +103,34 @@ class Estimator:
             if int(obj_id) not in info:
                 root = Path(hc["dataset"])
                 info.update(bop.load_models_info(root / "models" / "models_info.json"))
-        nets = {}
-        for name, wd in (("grouping", grouping), ("corrnet", corrnet),
-                         ("corrnet_nocc", corrnet_nocc)):
-            if wd is None:
-                continue
-            model, step, _ = _restore(wd, STAGE_TASKS[name])
-            nets[name] = be.Net.of(model, model.config)
-            sources[name] = f"{wd} @ step {step}"
-        return cls(s1, info, nets.get("grouping"), nets.get("corrnet"),
-                   nets.get("corrnet_nocc"), config or be.BackendConfig(), sources)
+        pg = None
+        if grouping is not None:
+            model, step, _ = _restore(grouping, "grouping")
+            pg = be.Net.of(model, model.config)
+            sources["grouping"] = f"{grouping} @ step {step}"
+        per_obj, boxes = {"corrnet": {}, "corrnet_nocc": {}}, {"corrnet": [], "corrnet_nocc": []}
+        for name, wds in (("corrnet", corrnet), ("corrnet_nocc", corrnet_nocc)):
+            for wd in [] if wds is None else [wds] if isinstance(wds, str | Path) else wds:
+                model, step, cfg = _restore(wd, "corrnet")
+                box = _box(cfg["corrnet"]["mins"], cfg["corrnet"]["sizes"])
+                boxes[name].append((str(wd), box))
+                net = be.Net.of(model, model.config)
+                obj = int(cfg["corrnet"].get("obj_id", 0) or 0)
+                if obj and obj in info and not _same_box(box, _box(info[obj].mins,
+                                                                   info[obj].sizes)):
+                    data_box = _fmt(_box(info[obj].mins, info[obj].sizes))
+                    raise ValueError(
+                        f"{wd}: a CorrNet of object {obj}'s box {_fmt(box)}, but object "
+                        f"{obj} of the data has the box {data_box}; retrain it on this "
+                        f"dataset's box (config corrnet.dataset)")
+                served = [o for o in sorted(s1) if o in info
+                          and _same_box(box, _box(info[o].mins, info[o].sizes))]
+                for o in served:
+                    per_obj[name].setdefault(o, net)
+                sources[f"{name}/obj_{obj:06d}" if obj else name] = (
+                    f"{wd} @ step {step}, objects {served or 'none'}")
+        return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
+                   config or be.BackendConfig(), sources, boxes)
 
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
@@ -116,20 +145,40 @@ class Estimator:
                                  found.get("corrnet_nocc"), models_info, config)
 
     # -- what can run -----------------------------------------------------------------------
-    @property
-    def stages(self) -> dict:
-        return {"grouping": self.pg, "corrnet": self.corrnet, "corrnet_nocc": self.corrnet_nocc}
+    def _has(self, name: str, obj_id: int) -> bool:
+        return self.pg is not None if name == "grouping" else obj_id in getattr(self, name)
 
     @property
     def missing_stages(self) -> list[str]:
-        return [n for n, net in self.stages.items() if net is None]
+        """The learned stages that no stage-1 object has."""
+        return [n for n in ("grouping", "corrnet", "corrnet_nocc")
+                if not any(self._has(n, o) for o in self.stage1)]
+
+    def methods_for_object(self, obj_id: int) -> list[str]:
+        return be.methods_for([n for n in ("grouping", "corrnet", "corrnet_nocc")
+                               if self._has(n, obj_id)])
 
     @property
     def available_methods(self) -> list[str]:
-        return be.methods_for([n for n, net in self.stages.items() if net is not None])
+        """The methods every stage-1 object can run (a CorrNet serves its own box only)."""
+        per = [self.methods_for_object(o) for o in sorted(self.stage1)] or [
+            be.methods_for([] if self.pg is None else ["grouping"])]
+        return [m for m in per[0] if all(m in p for p in per[1:])]
 
-    def nets(self) -> dict:
-        return {"pg": self.pg, "corrnet": self.corrnet, "corrnet_nocc": self.corrnet_nocc}
+    def nets(self, obj_id: int, method: str | None = None) -> dict:
+        """The learned stages for obj_id's windows. With `method`: a ValueError when it
+        needs a CorrNet and none in the run has obj_id's box (naming both boxes)."""
+        if method is not None:
+            scoring = be.check_method(method).scoring
+            if scoring.startswith("corrnet") and obj_id not in getattr(self, scoring):
+                info = self.models_info.get(obj_id)
+                mine = _fmt(_box(info.mins, info.sizes)) if info is not None else "(unknown)"
+                have = "; ".join(f"{wd}: {_fmt(b)}" for wd, b in self.boxes.get(scoring, [])) \
+                    or "none"
+                raise ValueError(f"method {method!r} needs a {scoring} of object {obj_id}'s box "
+                                 f"{mine}; the run's {scoring} boxes: {have}")
+        return {"pg": self.pg, "corrnet": self.corrnet.get(obj_id),
+                "corrnet_nocc": self.corrnet_nocc.get(obj_id)}
 
     # -- stages -----------------------------------------------------------------------------
     def windows(self, image, K, obj_id: int, boxes):
@@ -185,7 +234,7 @@ class Estimator:
         check_image_camera(image, K)
         methods = list(methods or self.available_methods)
         for m in methods:
-            be.check_method(m, self.available_methods)
+            be.check_method(m)
         K = np.asarray(K, np.float64)
         out, times = {}, {}
         key = jax.random.PRNGKey(seed)
@@ -203,8 +252,10 @@ class Estimator:
             res = {}
             for m in methods:
                 t1 = time.perf_counter()
+                nets = self.nets(obj_id, m)  # a CorrNet of another box: an error
+                be.check_method(m, self.methods_for_object(obj_id))
                 r = be.run_backend(key, hm, A, K[None], corners, m, config=self.config,
-                                   **self.nets())
+                                   **nets)
                 times[m] = times.get(m, 0.0) + 1e3 * (time.perf_counter() - t1)
                 res[m] = {"R": r["R"][0], "t": r["t"][0], "valid": bool(r["ok"][0]),
                           "score": float(np.mean(r["selection"]["score"][0]))}
@@ -241,6 +292,20 @@ def _float_image(image):
                        jnp.float32)
 
 
+def _box(mins, sizes) -> np.ndarray:
+    return np.concatenate([np.asarray(mins, np.float64), np.asarray(sizes, np.float64)])
+
+
+def _same_box(a, b) -> bool:
+    return bool(np.all(np.abs(np.asarray(a) - np.asarray(b)) <= BOX_TOL_MM))
+
+
+def _fmt(box) -> str:
+    b = np.asarray(box)
+    return (f"(mins {tuple(round(float(x), 2) for x in b[:3])}, sizes "
+            f"{tuple(round(float(x), 2) for x in b[3:])} mm)")
+
+
 def _read_config(workdir) -> dict:
     path = Path(workdir) / "config.json"
     if not path.exists():
@@ -262,10 +327,12 @@ def _restore(workdir, task: str):
 
 
 def find_stages(run_dir) -> dict:
-    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': ..., 'corrnet_nocc':
-    ...} of the train workdirs (holding config.json and checkpoints/) one or two levels
-    under run_dir, classified by task (corrnet by corrnet.correlation). Later duplicates
-    warn and are ignored."""
+    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': [workdir, ...],
+    'corrnet_nocc': [...]} (one CorrNet per object box) of the train workdirs (holding
+    config.json and checkpoints/) one or two levels under run_dir, classified by task
+    (corrnet by corrnet.correlation). A folder named obj_XXXXXX whose config is another
+    object's is a ValueError; later duplicate stage-1 / grouping runs warn and are
+    ignored (Estimator keeps the first CorrNet of each box)."""
     root = Path(run_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"run folder {root} does not exist")
@@ -293,13 +360,20 @@ def find_stages(run_dir) -> dict:
                 continue
             found["stage1"][obj] = wd
             continue
-        name = {"grouping": "grouping"}.get(task)
-        if task == "corrnet":
+        if task == "corrnet":  # one per object box: a list
             name = "corrnet" if cfg["corrnet"].get("correlation", True) else "corrnet_nocc"
-        if name is None:
+            obj = int(cfg["corrnet"].get("obj_id", 0) or 0)
+            named = re.fullmatch(r"obj_(\d+)", wd.name)
+            if named and int(named.group(1)) != obj:
+                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
+                                 f"but its config.json trains a CorrNet of object {obj}'s box "
+                                 f"(corrnet.obj_id); rename the folder or fix the config")
+            found.setdefault(name, []).append(wd)
             continue
-        if name in found:
-            warnings.warn(f"{wd}: a second {name} run, ignored", stacklevel=2)
+        if task != "grouping":
             continue
-        found[name] = wd
+        if "grouping" in found:
+            warnings.warn(f"{wd}: a second grouping run, ignored", stacklevel=2)
+            continue
+        found["grouping"] = wd
     return found

@@ -1,6 +1,7 @@
-"""Evaluation of heatmaps on a BOP split: per-channel peak error, and the poses of the
-DeepHMap baselines (global max + PnP; top pixels + RANSAC PnP) scored with ADD(-S) and the
-2-D projection metric (sec. 4.1).
+"""Evaluation of heatmaps on a BOP split: per-channel peak error, and the poses of two
+baselines scored with ADD(-S) and the 2-D projection metric (sec. 4.1): max + PnP (each
+channel's global max, PnP on those 8 points) and DeepHMap's max + RANSAC (`deephmap_ransac`:
+the harness's "deephmap" method, baselines.RANSAC_DEFINITION).
 
 Windows are the oracle ones of DESIGN.md: the square box around the GT bbox_obj
 (data.windows.square_box), so errors measure the heatmaps and the back-end, not a
@@ -24,12 +25,13 @@ from hmapjax.data import bop
 from hmapjax.data.heatmaps import global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
 from hmapjax.geometry.pnp import REFINE_STEPS
-from hmapjax.pipeline.baselines import ransac_pnp
+from hmapjax.pipeline import backend
+from hmapjax.pipeline.stage1 import to_backend_size
 
 PEAK_MIN_SCORE = 0.1  # a channel whose maximum is below this has no peak (occluded corner)
-RANSAC_TOP_K = 10  # pixels per channel handed to RANSAC (DeepHMap's RANSAC variant)
-RANSAC_ITERATIONS = 500
-RANSAC_REPROJ_PX = 5.0  # inlier threshold in image px, the 2-D projection metric's 5 px
+CHUNK = 16
+"""Windows per back-end call in deephmap_ransac, the last padded: the harness's chunk
+(pipeline.harness.CHUNK), so both run one compiled program."""
 _solve_pnp = jax.jit(geometry.solve_pnp_with_info, static_argnums=(4, 5))
 """One compiled program (eager, the unrolled solver dispatches hundreds of small ops)."""
 
@@ -99,7 +101,7 @@ def peak_errors(heatmaps, win: Windows, size: int):
 
 
 def max_pnp(heatmaps, win: Windows, corners):
-    """DeepHMap's baseline: per channel the global max, mapped to the image, then PnP on the
+    """max + PnP: per channel the global max, mapped to the image, then PnP on the
     channels that have a peak (score >= PEAK_MIN_SCORE). Returns R (W,3,3), t (W,3) from
     geometry.solve_pnp, valid (W,) and the OpenCV ITERATIVE solution on the same points
     as a cross-check (R_cv, t_cv; NaN where OpenCV fails or < 6 peaks)."""
@@ -124,30 +126,23 @@ def max_pnp(heatmaps, win: Windows, corners):
             "t_cv": t_cv}
 
 
-def top_pixels(heatmaps, k: int = RANSAC_TOP_K):
-    """The k highest pixels of each channel: uv (W,8,k,2) window px, score (W,8,k)."""
-    W, S, _, C = heatmaps.shape
-    flat = jnp.moveaxis(heatmaps.reshape(W, S * S, C), -1, 1)
-    score, idx = jax.lax.top_k(flat, k)
-    uv = jnp.stack([idx % S, idx // S], -1).astype(jnp.float32)
-    return jax.device_get(uv), jax.device_get(score)
-
-
-def ransac_pnp_pool(heatmaps, win: Windows, corners, k: int = RANSAC_TOP_K):
-    """DeepHMap's RANSAC variant: the top-k pixels of every channel (score >=
-    PEAK_MIN_SCORE) as 8k correspondences, mapped to the image, then
-    baselines.ransac_pnp (cv2.solvePnPRansac, EPnP minimal sets, RANSAC_ITERATIONS,
-    RANSAC_REPROJ_PX: top pixels sit within a pixel or two of the peak, so the 2-D
-    projection metric's 5 px is threshold enough)."""
-    uv, score = top_pixels(heatmaps, k)
-    W = len(uv)
-    uv_img = np.asarray(window_to_image(jnp.asarray(uv.reshape(W, -1, 2)),
-                                        jnp.asarray(win.A, jnp.float32)))
-    xyz = np.broadcast_to(np.repeat(np.asarray(corners, np.float64), k, axis=0),
-                          (W, 8 * k, 3))
-    R, t, ok, _ = ransac_pnp(uv_img, xyz, score.reshape(W, -1) >= PEAK_MIN_SCORE, win.K,
-                             iterations=RANSAC_ITERATIONS, reproj_px=RANSAC_REPROJ_PX)
-    return {"R": R, "t": t, "valid": ok}
+def deephmap_ransac(heatmaps, win: Windows, corners, seed: int = 0):
+    """DeepHMap's baseline as the harness runs it: pipeline.backend's "deephmap" method
+    (each channel's global max, the hypothesis pool around it, baselines.ransac_pnp:
+    RANSAC_DEFINITION) on heatmaps (W,S,S,8) of win's windows, resized to BACKEND_SIZE
+    first (stage1.to_backend_size). CHUNK windows per call, the keys those of
+    harness.run_method (fold_in(PRNGKey(seed), first window)): the same heatmaps give the
+    harness's poses. -> {R (W,3,3), t (W,3), valid (W,)} (valid: the back-end's ok)."""
+    hm, A = to_backend_size(jnp.asarray(heatmaps, jnp.float32), jnp.asarray(win.A, jnp.float32))
+    key, W, parts = jax.random.PRNGKey(seed), len(win.A), []
+    for i in range(0, W, CHUNK):
+        idx = np.minimum(np.arange(i, i + CHUNK), W - 1)
+        r = backend.run_backend(jax.random.fold_in(key, i), hm[idx], A[idx], win.K[idx],
+                                corners, "deephmap")
+        parts.append({k: r[k][:min(CHUNK, W - i)] for k in ("R", "t", "ok")})
+    return {"R": np.concatenate([p["R"] for p in parts]),
+            "t": np.concatenate([p["t"] for p in parts]),
+            "valid": np.concatenate([p["ok"] for p in parts])}
 
 
 def pose_scores(R, t, valid, win: Windows, model) -> dict:

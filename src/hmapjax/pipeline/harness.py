@@ -131,7 +131,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
     est = Estimator.from_run(run_dir, models_info=info)
     methods = list(methods or est.available_methods)
     for m in methods:
-        be.check_method(m, est.available_methods)
+        be.check_method(m)
     objs = _objects_in_split(root, split)
     skipped = [o for o in objs if o not in est.stage1]
     if skipped:
@@ -141,6 +141,10 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
     if not todo:
         raise bop.BOPFormatError(f"{root / split}: none of its objects {objs} has a stage-1 "
                                  f"model in {run_dir} (have {sorted(est.stage1)})")
+    for obj_id in todo:  # a CorrNet of another object's box, a missing stage: say so now
+        for m in methods:
+            est.nets(obj_id, m)
+            be.check_method(m, est.methods_for_object(obj_id))
     models = bop.load_models(root / "models", todo)
     key = jax.random.PRNGKey(seed)
     results = {}
@@ -164,10 +168,10 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
         pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
         for m in tqdm(methods, desc=f"obj {obj_id} methods", leave=False,
                       disable=not progress):
-            run_method(est, m, key, hm[:CHUNK], A[:CHUNK], win.K[:CHUNK], corners,
+            run_method(est, m, obj_id, key, hm[:CHUNK], A[:CHUNK], win.K[:CHUNK], corners,
                        CHUNK)  # compile and warm up: the times below are steady-state
             t1 = time.perf_counter()
-            parts = run_method(est, m, key, hm, A, win.K, corners, CHUNK)
+            parts = run_method(est, m, obj_id, key, hm, A, win.K, corners, CHUNK)
             ms = 1e3 * (time.perf_counter() - t1) / W
             R = np.concatenate([p["R"] for p in parts])
             t = np.concatenate([p["t"] for p in parts])
@@ -191,7 +195,8 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                       stage_ms if timings else {})
 
 
-def run_method(est: Estimator, method: str, key, heatmaps, A, K, corners, chunk: int):
+def run_method(est: Estimator, method: str, obj_id: int, key, heatmaps, A, K, corners,
+               chunk: int):
     """run_backend over windows in chunks of `chunk` (the last one padded by repeating its
     last window, so one compiled shape serves all) -> the list of per-chunk outputs."""
     W = len(heatmaps)
@@ -199,7 +204,7 @@ def run_method(est: Estimator, method: str, key, heatmaps, A, K, corners, chunk:
     for i in range(0, W, chunk):
         idx = np.minimum(np.arange(i, i + chunk), W - 1)
         r = be.run_backend(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
-                           method, config=est.config, **est.nets())
+                           method, config=est.config, **est.nets(obj_id, method))
         n = min(chunk, W - i)
         parts.append(jax.tree.map(lambda x, n=n: x[:n], r))
     return parts
@@ -233,13 +238,13 @@ def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5) -
     hm, A128 = est.heatmaps(obj_id, window, A, n_patches=64)
     out = {"heatmaps (64 patches)": _median_ms(
         lambda: est.heatmaps(obj_id, window, A, n_patches=64)[0], repeats)}
-    nets = est.nets()
+    nets = est.nets(obj_id)
     if est.pg is not None:
         from flax import nnx
 
         fwd = jax.jit(lambda s, h: nnx.merge(est.pg.graphdef, s)(h, train=False))
         out["grouping (PG)"] = _median_ms(lambda: fwd(est.pg.state, hm), repeats)
-    if est.corrnet is not None:
+    if obj_id in est.corrnet:
         out["CorrNet + pose"] = _median_ms(lambda: be.run_backend(
             key, hm, A128, K, corners, "max-corrnet", config=est.config, **nets)["R"],
             repeats)

@@ -4,7 +4,8 @@
                                scorable by the BOP toolkit
     results.md / results.csv   per object and method: ADD(-S) 0.1 d, 2-D projection 5 px
                                (+ ADD-S AUC for YCB-V-style data), false projection
-                               selections per 100 channels (fig. 4-5), windows, ms per window
+                               selections per 100 channels (fig. 4-5), windows, ms per window;
+                               under the table, the RANSAC baseline's one-line definition
     curves.png                 accuracy vs 2-D projection threshold 0-50 px (fig. 8)
     grouping.png               merged heatmaps vs PG output for the most occluded windows (fig. 6)
     overlays.png               frames with GT (colour) and estimated boxes (fig. 9, 10)
@@ -31,6 +32,7 @@ from hmapjax.data.bop_write import atomic_write, write_results_csv
 from hmapjax.data.heatmaps import corner_inside
 from hmapjax.metrics import false_projection_selections, paired_bootstrap
 from hmapjax.pipeline.backend import METHODS
+from hmapjax.pipeline.baselines import RANSAC_DEFINITION, RANSAC_NAME
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
 matplotlib.use("Agg")
@@ -106,7 +108,15 @@ def false_selections(sel_uv, uv_gt, size=BACKEND_SIZE) -> float:
                                              jnp.asarray(uv_gt, jnp.float32), 10.0, inside))
 
 
+def definitions(methods) -> list[str]:
+    """The one-line definitions of the baselines among `methods` (names of METHODS) that
+    the tables print under them: RANSAC's (baselines.RANSAC_DEFINITION)."""
+    return [RANSAC_DEFINITION] if any(METHODS[m].scoring == RANSAC_NAME
+                                      for m in methods) else []
+
+
 def markdown_table(rows, ev) -> str:
+    """The table of `rows` (table_rows), then the definitions of its baselines."""
     cols = ["add_0.1d", "proj2d_5px"] + (["adds_auc"] if ev.ycbv_style else [])
     head = {"add_0.1d": "ADD(-S) 0.1d", "proj2d_5px": "2D proj. 5 px",
             "adds_auc": "ADD-S AUC"}
@@ -116,7 +126,8 @@ def markdown_table(rows, ev) -> str:
         lines.append(f"| {x['obj_id']} | {x['label']} | {x['windows']} | "
                      + " | ".join(f"{100 * x[c]:.1f}%" for c in cols)
                      + f" | {x['fps']:.1f} | {x['ms_per_window']:.1f} |")
-    return "\n".join(lines)
+    notes = definitions(dict.fromkeys(x["method"] for x in rows))
+    return "\n".join(lines + ([""] + notes if notes else []))
 
 
 def verdict(rows, ev=None) -> str:
@@ -193,7 +204,8 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
         write_text(out / "runtime.md", runtime_table(timings, ev.device))
     summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
                "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
-               "rows": rows, "verdict": verdict(rows, ev), "timings_ms": timings or {}}
+               "rows": rows, "definitions": definitions(ev.methods),
+               "verdict": verdict(rows, ev), "timings_ms": timings or {}}
     write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

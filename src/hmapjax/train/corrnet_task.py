@@ -12,6 +12,7 @@ its top-weighted correspondences, OpenCV RANSAC, and the unweighted DLT + refine
 from __future__ import annotations
 
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +32,11 @@ SET_KEYS = ("uv", "xyz", "valid", "inlier", "uv_true", "xyz_centre", "xyz_scale"
 
 def corrnet_defaults() -> ml_collections.ConfigDict:
     """config.corrnet: model (corrnet_config name), correlation (True: CorrNet, False:
-    CorrNet w/o CC, sec. 4.3), box mins/sizes (mm; a LineMOD-sized default), the
+    CorrNet w/o CC, sec. 4.3), obj_id / dataset: the object whose 3-D box the net learns
+    (its min_* / size_* in DATASET/models/models_info.json, set into mins / sizes when
+    the task is built, so config.json records them; a CorrNet is specific to one box, as
+    stage 1 is to one object, and pipeline.estimator refuses it for another), box
+    mins/sizes (mm; used as given when obj_id is 0; a LineMOD-sized default), the
     generator's noise_px / peak_noise_px / wrong_peak_fraction / random_fraction,
     warmup_steps (classification only before), alpha / beta (eq. 8), top_fraction and
     top_per_channel (pose selection, models.corrnet.top_weight_mask), channel_offsets,
@@ -54,16 +59,43 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     constraints it learns nothing (the 3-D points are new every sample), as the
     paper's CC argument predicts."""
     return ml_collections.ConfigDict(dict(
-        model="paper", correlation=True, mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
+        model="paper", correlation=True, obj_id=0, dataset="",
+        mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
         noise_px=0.3, peak_noise_px=2.0, wrong_peak_fraction=0.1, random_fraction=0.1,
         warmup_steps=2000, alpha=1.0, beta=0.15, top_fraction=0.25, top_per_channel=True,
         channel_offsets=True, channel_check=True, eval_size=256,
     ))
 
 
+def resolve_box(cc) -> None:
+    """Set cc.mins / cc.sizes from cc.dataset's models_info.json entry of cc.obj_id (no-op
+    when obj_id is 0). ConfigError naming the key when the dataset or the object is
+    missing."""
+    from hmapjax.data import bop
+    from hmapjax.train.config import ConfigError
+
+    obj_id = int(cc.get("obj_id", 0) or 0)
+    if not obj_id:
+        return
+    if not cc.get("dataset"):
+        raise ConfigError(f"config.corrnet.obj_id={obj_id} needs config.corrnet.dataset: the "
+                          "BOP folder whose models/models_info.json gives the object's box")
+    path = Path(cc.dataset) / "models" / "models_info.json"
+    try:
+        infos = bop.load_models_info(path)
+    except bop.BOPFormatError as e:
+        raise ConfigError(f"config.corrnet.dataset: {e}") from None
+    if obj_id not in infos:
+        raise ConfigError(f"config.corrnet.obj_id={obj_id}: {path} has no object {obj_id} "
+                          f"(objects {sorted(infos)})")
+    cc.mins = tuple(float(x) for x in infos[obj_id].mins)
+    cc.sizes = tuple(float(x) for x in infos[obj_id].sizes)
+
+
 class CorrNetTask:
     def __init__(self, config):
         self.cc = config.corrnet
+        resolve_box(self.cc)
         self.net = corrnet.corrnet_config(
             self.cc.model, warmup_steps=self.cc.warmup_steps, alpha=self.cc.alpha,
             beta=self.cc.beta, top_fraction=self.cc.top_fraction,
@@ -106,8 +138,11 @@ class CorrNetTask:
         graphdef, state = nnx.split(model)
         w, (R, t, ok), dlt = jax.device_get(eval_poses(graphdef, state, b, self.net))
         out = corner_scores("corrnet", R, t, ok, b, self.cc)
+        # baselines.RANSAC_DEFINITION: the sets are in window px of a BACKEND_SIZE window
+        from hmapjax.pipeline.baselines import RANSAC_NAME
+
         R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
-        out.update(corner_scores("ransac", R, t, ok, b, self.cc))
+        out.update(corner_scores(RANSAC_NAME, R, t, ok, b, self.cc))
         out.update(corner_scores("dlt_all", *dlt, b, self.cc))
         pred = np.asarray(w > 0) & b["valid"]
         out["precision"] = float((pred & b["inlier"]).sum() / max(pred.sum(), 1))

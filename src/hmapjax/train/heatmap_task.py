@@ -8,7 +8,8 @@ device (models/augment.py) — so a resumed run sees the same data. loss(): heat
 the predictions against Gaussian corner targets (data/heatmaps.py) with background and
 occluder patches (object fraction < min_object_fraction) given zero targets. evaluate():
 merged heatmaps of the oracle windows (pipeline/stage1.py), the median peak error and the
-max + PnP / RANSAC pose accuracies (pipeline/evaluate.py).
+pose accuracies of max + PnP and of DeepHMap's max + RANSAC as the harness runs it
+(pipeline/evaluate.py; the metrics `ransac_*`: baselines.RANSAC_DEFINITION).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from hmapjax.models.hourglass import (
     output_uv,
 )
 from hmapjax.pipeline import evaluate as ev
+from hmapjax.pipeline.baselines import RANSAC_NAME
 from hmapjax.pipeline.stage1 import merged_heatmaps
 
 
@@ -236,12 +238,13 @@ def corner_loss(pred_uv, uv, keep, inside, size):
 
 def score_windows(heatmaps, win, model, size, prefix=""):
     """The stage-1 numbers of one set of windows: median peak error (window px, corners
-    inside the window), max + PnP and RANSAC accuracies (5 px 2-D projection, 0.1 d ADD(-S))."""
+    inside the window), max + PnP and RANSAC (DeepHMap's max + RANSAC on the hypothesis
+    pool, evaluate.deephmap_ransac) accuracies (5 px 2-D projection, 0.1 d ADD(-S))."""
     p = f"{prefix}/" if prefix else ""
     err = ev.peak_errors(heatmaps, win, size)
     out = {f"{p}peak_err_px": float(np.nanmedian(err))}
     for name, r in (("max_pnp", ev.max_pnp(heatmaps, win, model.corners)),
-                    ("ransac", ev.ransac_pnp_pool(heatmaps, win, model.corners))):
+                    (RANSAC_NAME, ev.deephmap_ransac(heatmaps, win, model.corners))):
         s = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)
         out[f"{p}{name}_proj2d_5px"] = s["acc_proj2d_5px"]
         out[f"{p}{name}_add_0.1d"] = s["acc_add_0.1d"]
