@@ -12,8 +12,10 @@ Every (grouping, scoring) pair is a method; METHODS names the ones the paper com
 `backend_fn(grouping, scoring, ...)` returns a jitted function of a whole batch of windows
 (vmapped inside: one compile per batch shape, no host round-trip); "ransac" is the one
 scorer that is not jnp (OpenCV), so the jitted part returns the pool and `run_backend`
-finishes on the host. Inputs are in the image's frame: the pool's window pixels are
-mapped through A^-1 and posed with the image's K, so a window's scale does not matter.
+finishes on the host. The jnp scorers pose in the image's frame (the pool's window
+pixels mapped through A^-1, the image's K); RANSAC (baselines.RANSAC_DEFINITION) poses
+the window pixels with the window's camera A @ K, its threshold in window pixels: the
+same pose either way, and a window's scale does not change the threshold.
 
 Windows are BACKEND_SIZE (128) px, the paper's: radii and thresholds are in those pixels
 (pipeline.stage1.to_backend_size resizes a smaller stage-1 output).

@@ -45,19 +45,14 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     channel_offsets=True (our choice; the paper feeds CNe's five inputs only): each point
     also gets its offset from its channel's peak (models.corrnet.peak_offsets). A CNe
     mixes points only through its context norms, so it must first learn to cluster the
-    pool by corner; the offset hands it the cluster. Measured with the demo's small
-    CorrNet (800 steps, lmo-tiny object 2's box, held-out synthetic sets; 2-core CPU):
-    inlier AUC 0.62 -> 0.87, 2-D 5 px 19% -> 32% (RANSAC 94% on the same pools); on
-    real stage-1 pools (docs/results.md) max + CorrNet 0% -> 28%. False: the paper's
-    inputs (the ablation).
+    pool by corner; the offset hands it the cluster. False: the paper's inputs (the
+    ablation, experiments/corrnet.py's sweep()).
 
     channel_check=True (ours too): models.corrnet.ChannelCheck, an MLP over the 8 peaks in
     corner order that rejects whole wrong-peak clusters, which no per-point score can
-    (they are tight, well-formed clusters in the wrong place). Same set-up: 2-D 5 px
-    32% -> 49% at 800 steps, 59% at 1600, 61% at 2400 (its channel accuracy 0.96 by
-    1600; it needs ~1000 steps of batch 32 to leave the prior). Without correlation
-    constraints it learns nothing (the 3-D points are new every sample), as the
-    paper's CC argument predicts."""
+    (they are tight, well-formed clusters in the wrong place). Without correlation
+    constraints it has nothing to learn (the 3-D points are new every sample), as the
+    paper's CC argument predicts. What each measured is in docs/results.md."""
     return ml_collections.ConfigDict(dict(
         model="paper", correlation=True, obj_id=0, dataset="",
         mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
