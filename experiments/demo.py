@@ -112,12 +112,13 @@ def stage_table(out: Path, stage1: Path) -> str:
         f"{val(s1, 'val/max_pnp_proj2d_5px', pct)} | chance ~30 px |",
         f"| 2: PG | val oracle windows (stage-1 heatmaps) | FPS "
         f"{val(pg, 'fps_pg', '{:.1f}')} / 100 ch. | max: {val(pg, 'fps_max', '{:.1f}')} |",
-        f"| 3: CorrNet | synthetic pools (CC) | 2-D 5 px "
-        f"{val(cc, 'corrnet_proj2d_5px', pct)} | RANSAC {val(cc, 'ransac_proj2d_5px', pct)} |",
-        f"| 3: CorrNet w/o CC | synthetic pools (free 3-D points) | 2-D 5 px "
-        f"{val(free, 'corrnet_proj2d_5px', pct)} "
-        f"| RANSAC {val(free, 'ransac_proj2d_5px', pct)} |",
     ]
+    for name, ev in (("CorrNet", cc), ("CorrNet w/o CC", free)):  # both on the same pools
+        rows.append(
+            f"| 3: {name} | synthetic pools, CC / free 3-D points (the same for both nets) "
+            f"| 2-D 5 px {val(ev, 'cc/corrnet_proj2d_5px', pct)} / "
+            f"{val(ev, 'nocc/corrnet_proj2d_5px', pct)} | RANSAC "
+            f"{val(ev, 'cc/ransac_proj2d_5px', pct)} / {val(ev, 'nocc/ransac_proj2d_5px', pct)} |")
     return "\n".join(rows)
 
 

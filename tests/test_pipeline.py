@@ -66,11 +66,20 @@ def test_demo_chain_writes_every_artefact(demo_run, lmo_tiny):
     runtime = (ev / "runtime.md").read_text()
     assert "heatmaps (64 patches)" in runtime and "CorrNet + pose" in runtime
     # Each stage's own held-out score, as its run logged it (here: the 6-step test runs).
-    stages = [x for x in (ev / "stages.md").read_text().splitlines()
-              if x.startswith("| 3: CorrNet |")]
-    logged = (out / "corrnet" / "obj_000002" / "log.jsonl").read_text().splitlines()
-    last = [json.loads(x)["eval"] for x in logged if '"eval"' in x][-1]
-    assert len(stages) == 1 and f"RANSAC {100 * last['ransac_proj2d_5px']:.1f}%" in stages[0]
+    # Both CorrNets on the same held-out pools of both kinds: the same RANSAC numbers.
+    stages = [x for x in (ev / "stages.md").read_text().splitlines() if x.startswith("| 3: ")]
+    last = {}
+    for name in ("corrnet", "corrnet_nocc"):
+        logged = (out / name / "obj_000002" / "log.jsonl").read_text().splitlines()
+        last[name] = [json.loads(x)["eval"] for x in logged if '"eval"' in x][-1]
+    cc = last["corrnet"]
+    assert len(stages) == 2 and stages[0].startswith("| 3: CorrNet |")
+    ransac = (f"RANSAC {100 * cc['cc/ransac_proj2d_5px']:.1f}% / "
+              f"{100 * cc['nocc/ransac_proj2d_5px']:.1f}%")
+    assert all(ransac in row for row in stages)
+    assert cc["corrnet_proj2d_5px"] == cc["cc/corrnet_proj2d_5px"]
+    assert last["corrnet_nocc"]["corrnet_proj2d_5px"] == last["corrnet_nocc"][
+        "nocc/corrnet_proj2d_5px"]
 
 
 def _hand_built(lmo_tiny, dst, shift_width=0):

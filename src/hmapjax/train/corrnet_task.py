@@ -127,20 +127,28 @@ class CorrNetTask:
         return loss, {k: v for k, v in m.items() if k != "loss"}
 
     def evaluate(self, model, config):
-        # Held out: a fixed key no training step uses, the set kind of this run.
-        b = jax.device_get(self._sets(jax.random.PRNGKey(10**6 + 7), self.cc.eval_size,
-                                      self.cc.correlation))
-        graphdef, state = nnx.split(model)
-        w, (R, t, ok), dlt = jax.device_get(eval_poses(graphdef, state, b, self.net))
-        out = corner_scores("corrnet", R, t, ok, b, self.cc)
-        # baselines.RANSAC_DEFINITION: the sets are in window px of a BACKEND_SIZE window
+        """Held-out sets (fixed keys no training step uses) of both kinds, with correlation
+        constraints ("cc") and without ("nocc"), the same pools for every run, so CorrNet
+        and CorrNet w/o CC are compared on equal terms: metrics "cc/..." and "nocc/...".
+        The run's own kind is also reported without a prefix (its best_metric)."""
         from hmapjax.pipeline.baselines import RANSAC_NAME
 
-        R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
-        out.update(corner_scores(RANSAC_NAME, R, t, ok, b, self.cc))
-        out.update(corner_scores("dlt_all", *dlt, b, self.cc))
-        pred = np.asarray(w > 0) & b["valid"]
-        out["precision"] = float((pred & b["inlier"]).sum() / max(pred.sum(), 1))
+        graphdef, state = nnx.split(model)
+        out = {}
+        for kind, correlation in (("cc", True), ("nocc", False)):
+            b = jax.device_get(self._sets(jax.random.PRNGKey(10**6 + 7), self.cc.eval_size,
+                                          correlation))
+            w, (R, t, ok), dlt = jax.device_get(eval_poses(graphdef, state, b, self.net))
+            m = corner_scores("corrnet", R, t, ok, b, self.cc)
+            # baselines.RANSAC_DEFINITION: the sets are in window px of a BACKEND_SIZE window
+            R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
+            m.update(corner_scores(RANSAC_NAME, R, t, ok, b, self.cc))
+            m.update(corner_scores("dlt_all", *dlt, b, self.cc))
+            pred = np.asarray(w > 0) & b["valid"]
+            m["precision"] = float((pred & b["inlier"]).sum() / max(pred.sum(), 1))
+            out.update({f"{kind}/{k}": v for k, v in m.items()})
+            if correlation == bool(self.cc.correlation):
+                out.update(m)
         return out
 
 
