@@ -1,7 +1,7 @@
 """Stage 3: CorrNet on synthetic correspondence sets (train/corrnet_task.py), sec. 3.3-3.4.
 
     hmapjax train --config experiments/corrnet.py:cc --workdir runs/corrnet-cc
-    hmapjax train --config experiments/corrnet.py:nocc --workdir runs/corrnet-nocc
+    hmapjax train --config "experiments/corrnet.py:CorrNet w/o CC" --workdir runs/corrnet-nocc
 
 cc: CorrNet (sets with correlation constraints: 8 corner clusters of 60 hypotheses within
 R = 10 px of a jittered peak, 10% wrong peaks, 10% random points); nocc: CorrNet w/o CC
@@ -12,17 +12,22 @@ weighted PnP, OpenCV RANSAC and the unweighted DLT (2-D projection 5 px, ADD 0.1
 the box corners). Synthetic numbers, not LineMOD's; the paper expects CorrNet > CorrNet
 w/o CC > RANSAC on its tables 1-2.
 
-args: cc | nocc | cc-small | nocc-small | test.
+args: cc | nocc | cc-small | nocc-small | test, or the paper's names (sec. 4.3, tables
+1-2): "CorrNet" (= cc) and "CorrNet w/o CC" (= nocc), quoted on a shell command line as
+above. Default cc-small. test: the small net, 6 steps of batch 4, for the tests.
 """
 
 from hmapjax.train.config import choose_arg, default_config
 from hmapjax.train.corrnet_task import corrnet_defaults
 
 ARGS = ("cc", "nocc", "cc-small", "nocc-small", "test")
+PAPER_NAMES = {"CorrNet": "cc", "CorrNet w/o CC": "nocc"}
+"""The paper's names of its two CorrNets (as pg.py accepts PG-x-y names): full size."""
 
 
 def get_config(arg=None):
-    arg = choose_arg(arg, ARGS, "cc-small")
+    arg = choose_arg(arg, ARGS + tuple(PAPER_NAMES), "cc-small")
+    arg = PAPER_NAMES.get(arg, arg)
     c = default_config()
     c.task = "corrnet"
     c.corrnet = corrnet_defaults()

@@ -7,9 +7,16 @@ tiny (CPU): the `tiny` hourglass (16 px patches of 64 px windows), object 2 of t
 synthetic lm-tiny set with 30 frames per scene (made on first use, ~2 min), a 2048-window
 crop pool (half rendered from a view grid, half cut from the train frames with in-plane
 rotation, sec. 3.4; ~1 min), 64 patches per step (8 windows x 8), Adam 1e-3 with
-warm-up and cosine decay. Evaluated on oracle windows of the lm-tiny and lmo-tiny test
-sets (synthetic; not LineMOD numbers): median per-channel peak error, and the max + PnP /
-RANSAC accuracies. Measured (2-core CPU, shared with other jobs): 12k steps in 39 min
+warm-up and cosine decay. Evaluated on the val split's oracle windows of its training
+set (synthetic; not LineMOD numbers): median per-channel peak error, and the max + PnP /
+RANSAC accuracies. Every variant runs as written on a fresh clone: the datasets it names
+are made by the task when absent (heatmap.synth_preset), and its evaluation defaults to
+the training set. To score the occluded set too (as the numbers below), make it and name
+it:
+    hmapjax synth --preset lmo-tiny --frames 30 --out runs/data/lmo-tiny-30
+    hmapjax train --config experiments/heatmap.py:tiny --workdir runs/heatmap-tiny \
+        "--config.heatmap.eval_datasets=('', 'runs/data/lmo-tiny-30')"
+Measured (2-core CPU, shared with other jobs): 12k steps in 39 min
 (~30 min alone); the loss sits on the mean-heatmap plateau for ~2k steps, then the peaks
 form; at 12k steps the lm-tiny test windows have a 4.4 px median peak error and 23% (max
 + PnP) / 33% (RANSAC) 2-D projection accuracy, the occluded lmo-tiny windows 9.5 px and
@@ -85,7 +92,6 @@ def get_config(arg=None):
     c.best_mode = "max"
     if arg == "tiny":
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 12000, 200, 2000, 1000
-        c.heatmap.eval_datasets = ("", "runs/data/lmo-tiny-30")
     elif arg == "demo-s5":  # session 5's demo recipe: the baseline of the benchmark
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 1700, 100, 1700, 850
         c.optimizer.learning_rate = 3e-3

@@ -7,9 +7,11 @@
 
 The arg is any PG name (PG-<x>-<y>[ w/o SC][+D], models.grouping.NAME_GRAMMAR; default
 the paper's best, PG-2-2048+D), `demo` (`make demo`'s: PG-2-512+D, the best case's shape
-(d) at a quarter of its width, 800 steps on a stage-1 heatmap cache, ~2 min on 2 cores;
-the paper's 2048 units take ~4x longer per step) or `test` (PG-1-64 on 32 px maps, 6
-steps, for the tests).
+(d) at a quarter of its width, 800 steps, ~2 min on 2 cores; the paper's 2048 units take
+~4x longer per step; as written it trains on simulated windows, so it runs on a fresh
+clone; the demo passes its stage-1 heatmap cache with --config.grouping.source=cache
+--config.grouping.cache=... --config.grouping.eval_cache=...) or `test` (PG-1-64 on 32 px
+maps, 6 steps, for the tests).
 sweep() lists the fig. 4/5 configurations (models.grouping.PAPER_CONFIGS), one run each.
 
 Defaults (CPU): simulated merged heatmaps (data.heatmap_sim: per channel the true peak,
@@ -67,8 +69,9 @@ def get_config(arg=None):
         c.batch_size = 8
         c.progress = False
     elif arg == "demo":
+        # simulated windows unless a cache is passed (the demo passes source, cache and
+        # eval_cache): no config here names a file that a fresh clone lacks
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 800, 50, 0, 800
-        c.grouping.source = "cache"  # the demo passes grouping.cache
     else:
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 3000, 100, 500, 500
     return c

@@ -13,7 +13,7 @@ import optax
 import pytest
 from flax import nnx
 
-from hmapjax.data.correspondences import TAU_PX, corrnet_correspondences
+from hmapjax.data.correspondences import TAU_PX, WRONG_PEAK_PX, corrnet_correspondences
 from hmapjax.geometry import box_corners, project
 from hmapjax.metrics import proj2d
 from hmapjax.models import corrnet as cn
@@ -98,6 +98,29 @@ def test_training_set_outlier_knobs():
     np.testing.assert_allclose(off.reshape(-1, 2).std(0), 0.5, rtol=0.25)
     with pytest.raises(ValueError, match="n_per_channel"):
         corrnet_correspondences(jax.random.key(0), 2, MINS, SIZES, n_per_channel=1)
+
+
+def test_wrong_peaks_do_not_move_with_the_radius():
+    # The outlier model belongs to the heatmaps, not the pool (fig. 7 varies R alone):
+    # WRONG_PEAK_PX in px at every R, the R = 10 default's (R + tau, 6 R) = (15, 60).
+    from hmapjax.pipeline.hypotheses import RADIUS_PX
+
+    assert WRONG_PEAK_PX == (RADIUS_PX + TAU_PX, 6 * RADIUS_PX)
+    d2, d10, d14 = (_draw(4, radius=r, wrong_peak_fraction=0.5) for r in (2.0, 10.0, 14.0))
+    for d in (d2, d14):  # same key: the same peaks, right and wrong, at every R
+        np.testing.assert_array_equal(d["peak_uv"], d10["peak_uv"])
+        np.testing.assert_array_equal(d["wrong_channel"], d10["wrong_channel"])
+    w = d10["wrong_channel"]
+    mag = np.linalg.norm(d10["peak_uv"] - d10["ref_uv"], axis=-1)[w]
+    inside = np.all((d10["peak_uv"][w] > 0.0) & (d10["peak_uv"][w] < S - 1.0), -1)  # unclipped
+    assert w.sum() > 40 and inside.mean() > 0.8
+    assert mag[inside].min() >= 15.0 - 1e-3 and mag[inside].max() <= 60.0 + 1e-3
+    assert 30.0 < np.median(mag[inside]) < 45.0  # uniform on (15, 60): median 37.5
+    # the POI still follows R: the samples' spread around the peak
+    for d, r in ((d2, 2.0), (d14, 14.0)):
+        off = d["uv"].reshape(B, 8, NCH, 2)[:, :, 1:] - d["peak_uv"][:, :, None]
+        keep = ~d["random"].reshape(B, 8, NCH)[:, :, 1:]
+        assert np.linalg.norm(off, axis=-1)[keep].max() < r + 2.0
 
 
 # --- context norm and the network ------------------------------------------------------

@@ -67,6 +67,25 @@ CONFIDENCE_SIGMA = 4.0
 the (jittered) peak: the GT heatmaps' sigma (data.heatmaps.SIGMA). CorrNet ignores it by
 default (CorrNetConfig.use_confidence)."""
 
+WRONG_PEAK_PX = (15.0, 60.0)
+"""Displacement (window px, uniform; random direction) of a wrong-peak channel's selected
+peak from the true projection: the outlier model of the stage-1 heatmaps, so it is fixed
+in pixels and does not move with the pool radius R (fig. 7 varies R with the outlier model
+held; it was (R + tau, 6 R), 7-12 px at R = 2 and 19-84 px at R = 14). Why this range:
+  - the typical wrong peak of stage 1 is another corner lighting up (fig. 6; the PG
+    simulator's corner distractors, data.heatmap_sim). On these sets' views (128 px
+    windows, WINDOW_SCALE; 2048 views of the default 100 x 80 x 60 mm box) a corner's
+    nearest other corner lies at a median of 25 px (5-95%: 8-42 px), and 83% of those
+    distances fall in 15-60 px;
+  - the lower end is the FPS radius (10 px, sec. 4.2: a selection further off is false)
+    plus tau: at the default R = 10 px no sample of a wrong cluster is an inlier, so the
+    channel is wrong as a whole (at larger R its disc may reach the tau-disc; the labels
+    are still by distance, so stay right);
+  - it is the range the R = 10 default gave before (R + tau, 6 R), so the training sets
+    of every run made at R = 10 are unchanged.
+The corrnet task's training sets and experiments/corrnet_poi.py's held-out pools both take
+this default."""
+
 WINDOW_SCALE = (1.1, 1.6)
 """Window side / largest side of the projected corners' bbox, uniform in this range. At
 inference the window is 1.5x the *silhouette* bbox (data.windows.DEFAULT_SCALE), which holds
@@ -116,8 +135,9 @@ def _corrnet_set(key, batch, corners, K, distance, window_scale, radius, n_per_c
     ref_xyz = jnp.where(correlation, jnp.broadcast_to(corners, (batch, C, 3)), free_xyz)
     # Reprojected rather than free_uv itself: labels then match the 3-D points to rounding.
     ref_uv = jnp.where(correlation, uv_c, project(free_xyz, R, t, Kw))
-    # The selected peaks: jittered, or (a wrong channel) displaced by more than R + tau so
-    # the whole cluster is wrong; flipped back into the window when it would leave it.
+    # The selected peaks: jittered, or (a wrong channel) displaced by U(wrong_peak_px) px
+    # (WRONG_PEAK_PX: beyond R + tau at R = 10, so the whole cluster is wrong); flipped back
+    # into the window when it would leave it.
     peak = ref_uv + peak_noise_px * jax.random.normal(keys[4], (batch, C, 2), dtype)
     wrong = jax.random.uniform(keys[5], (batch, C)) < wrong_peak_fraction
     mag = jax.random.uniform(keys[6], (batch, C), dtype, wrong_peak_px[0], wrong_peak_px[1])
@@ -167,7 +187,8 @@ def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINE
                             distance=LINEMOD_DISTANCE, window_size=WINDOW_SIZE,
                             window_scale=WINDOW_SCALE, radius=10.0, n_per_channel=60,
                             peak_noise_px=2.0, noise_px=0.3, wrong_peak_fraction=0.1,
-                            wrong_peak_px=None, random_fraction=0.1, tau_px=TAU_PX):
+                            wrong_peak_px=WRONG_PEAK_PX, random_fraction=0.1,
+                            tau_px=TAU_PX):
     """A batch of CorrNet training pools, drawn as at inference (paper sec. 3.4, 4.3).
 
     Per sample: a virtual camera on a view sphere (LineMOD K, distance range) around the
@@ -184,8 +205,9 @@ def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINE
     the others p_c + U(disc of `radius`) + N(0, noise_px^2). Noise and outliers:
       peak jitter: p_c = q_c + N(0, peak_noise_px^2 I), q_c the true projection;
       wrong peaks: with probability wrong_peak_fraction a channel's peak is displaced by
-        U(wrong_peak_px) px (default (radius + tau_px, 6 radius)) in a random direction
-        (mirrored if it would leave the window), so its whole cluster is wrong;
+        U(wrong_peak_px) px (default WRONG_PEAK_PX = (15, 60), fixed in px whatever the
+        radius) in a random direction (mirrored if it would leave the window), so its
+        whole cluster is wrong while radius <= wrong_peak_px[0] - tau_px;
       random points: each non-peak slot with probability random_fraction is replaced by a
         point uniform in the window.
     Labels: inlier = valid and ||uv - q_c|| < tau_px. Slots outside the window are invalid
@@ -196,8 +218,8 @@ def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINE
     inlier with probability (tau/R)^2 (exact while |jitter| <= R - tau, i.e. 95.6% of
     peaks for the defaults), its peak with 1 - exp(-tau^2 / (2 peak_noise_px^2)); a
     random point with ~pi tau^2 / S^2; a wrong channel never (before clipping to the
-    window). Expected inlier ratio among valid slots, f_w = wrong_peak_fraction, f_r =
-    random_fraction:
+    window, and while radius <= wrong_peak_px[0] - tau_px = 10 px). Expected inlier ratio
+    among valid slots, f_w = wrong_peak_fraction, f_r = random_fraction:
       (1 - f_w) [ (1/N) (1 - e^{-tau^2/2 s_p^2}) + (1 - 1/N) ((1 - f_r)(tau/R)^2
                   + f_r pi tau^2 / S^2) ]
     = 0.214 for the defaults (tau 5, R 10, s_p 2, f_w = f_r = 0.1, N = 60, S = 128).
@@ -216,8 +238,6 @@ def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINE
     """
     f32 = jnp.float32
     corners = box_corners(jnp.asarray(mins, f32), jnp.asarray(sizes, f32))
-    if wrong_peak_px is None:
-        wrong_peak_px = (radius + tau_px, 6.0 * radius)
     if n_per_channel < 2:
         raise ValueError(f"n_per_channel must be >= 2 (a peak and samples), got {n_per_channel}")
     return _corrnet_set(

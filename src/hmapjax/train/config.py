@@ -75,8 +75,13 @@ RESUME_SAFE_KEYS = ("steps", "log_every", "eval_every", "ckpt_every", "keep", "m
 
 
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
-    """`path/to/file.py[:arg]` -> the file's `get_config(arg)` (arg None when omitted)."""
-    path_s, _, arg = spec.partition(":")
+    """`path/to/file.py[:arg]` -> the file's `get_config(arg)` (arg None when omitted).
+
+    The path ends at the first `.py:` (or is the whole spec), so a path may hold a colon
+    and the arg is everything after it, spaces and colons included: a shell passes
+    "experiments/corrnet.py:CorrNet w/o CC" (quoted) as one argument."""
+    path_s, sep, arg = spec.partition(".py:")
+    path_s = path_s + ".py" if sep else spec
     path = Path(path_s)
     if not path_s.endswith(".py"):
         raise ConfigError(f"config {spec!r}: expected path/to/file.py[:arg]")
