@@ -1129,3 +1129,34 @@ def test_trace_count():
                                                  d["xyz"].astype(np.float32), w))
     assert TRACES[("pnp", *sig)] == 1, dict(TRACES)
     assert TRACES[(("dlt", "inverse"), *sig)] == 1
+
+
+def test_a_reflected_dlt_is_put_in_front_of_the_camera_and_flagged_if_not():
+    """Cheirality. P = K [A | t] with A a reflection (det -1, what a noisy DLT of a near-planar
+    pool can return) and the points in front: the det(A) > 0 rule flips P and puts the
+    object behind the camera (the mirrored pose projects the points where they are); with
+    the centroid, the sign keeps it in front and R is the proper rotation nearest to A.
+    solve_pnp_with_info flags a pose behind the camera as invalid."""
+    K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+    R = np.asarray(exp_map(jnp.array([0.3, -0.2, 0.5])))
+    t = np.array([20.0, -10.0, 800.0])
+    A = R @ np.diag([1.0, 0.95, -0.9])  # a reflection, distinct singular values
+    P = jnp.asarray(K @ np.c_[A, t], jnp.float32)
+    Kj = jnp.asarray(K, jnp.float32)
+    _, t_det = pose_from_projection(P, Kj)
+    assert float(t_det[2]) < 0  # the old rule: behind the camera
+    R_c, t_c = pose_from_projection(P, Kj, jnp.zeros(3, jnp.float32))
+    # the proper rotation nearest to A flips its smallest singular direction: R itself;
+    # lambda = the RMS singular value, sqrt((1 + 0.95^2 + 0.9^2) / 3)
+    np.testing.assert_allclose(np.asarray(R_c), R, atol=1e-5)
+    lam = np.sqrt((1 + 0.95**2 + 0.9**2) / 3)
+    np.testing.assert_allclose(np.asarray(t_c), t / lam, rtol=1e-5)
+    # a valid, in-front pose from exact correspondences stays valid; the same pose moved
+    # behind the camera (the points' mirror image) is flagged
+    corners = np.asarray(box_corners(jnp.asarray(MINS), jnp.asarray(SIZES)))
+    uv = (corners @ R.T + t) @ K.T
+    uv = jnp.asarray(uv[:, :2] / uv[:, 2:], jnp.float32)
+    w = jnp.ones(8, jnp.float32)
+    R1, t1, info = pnp(uv, jnp.asarray(corners, jnp.float32), w, Kj)
+    assert bool(info["valid"]) and float(t1[2]) > 0
+    np.testing.assert_allclose(np.asarray(t1), t, atol=0.5)

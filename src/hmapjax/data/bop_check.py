@@ -350,13 +350,7 @@ class _Checker:
             return None
         mi = self.models_dir / "models_info.json"
         out = {}
-        for im_id, lst in entries.items():
-            where = f"image '{im_id}'"
-            if images is not None and im_id not in images:
-                self.add(path, where, "not listed in scene_camera.json")
-            if not isinstance(lst, list):
-                self.add(path, where, "expected a list of instances")
-                continue
+        for im_id, where, lst in self.image_lists(path, entries, images):
             out[im_id] = []
             for i, e in enumerate(lst):
                 w = f"{where}, entry {i}"
@@ -382,6 +376,18 @@ class _Checker:
                 out[im_id].append(g)
         return out
 
+    def image_lists(self, path: Path, entries: dict, images):
+        """(im_id, where, list) of a per-image file's entries that are lists; an image not
+        in scene_camera.json or an entry that is not a list is a problem."""
+        for im_id, lst in entries.items():
+            where = f"image '{im_id}'"
+            if images is not None and im_id not in images:
+                self.add(path, where, "not listed in scene_camera.json")
+            if not isinstance(lst, list):
+                self.add(path, where, "expected a list of instances")
+                continue
+            yield im_id, where, lst
+
     def scene_gt_info(self, sdir: Path, images, gts) -> None:
         path = sdir / "scene_gt_info.json"
         if not path.exists():
@@ -391,13 +397,7 @@ class _Checker:
         entries = self.json(path, "image")
         if entries is None:
             return
-        for im_id, lst in entries.items():
-            where = f"image '{im_id}'"
-            if images is not None and im_id not in images:
-                self.add(path, where, "not listed in scene_camera.json")
-            if not isinstance(lst, list):
-                self.add(path, where, "expected a list of instances")
-                continue
+        for im_id, where, lst in self.image_lists(path, entries, images):
             n_gt = len(gts.get(im_id, [])) if gts is not None else len(lst)
             if len(lst) != n_gt:
                 self.add(path, where, f"{len(lst)} entries but {n_gt} instances in "

@@ -134,20 +134,36 @@ def reproject(P, xyz):
     return h[..., :2] / h[..., 2:3]
 
 
-def pose_from_projection(P, K):
+def pose_from_projection(P, K, centroid=None):
     """Decompose P ~ K [R | t] with known K (...,3,3) -> R (...,3,3) in SO(3), t (...,3).
 
-    K^-1 P = lambda [A | b]; the sign makes det(A) > 0 (a proper rotation, and for a P
-    from weighted_dlt the object centroid in front of the camera), R is the rotation
-    nearest to A (polar decomposition, det +1, guarded gradient), lambda = trace(R^T A)/3
-    (the mean singular value), t = b / lambda.
+    K^-1 P = lambda [A | b]; the sign of P is chosen so that the `centroid` (...,3) of the
+    object points is in front of the camera (cheirality), or, without a centroid, so that
+    det(A) > 0. R is the proper rotation nearest to A (polar decomposition, det +1,
+    guarded gradient), lambda = trace(R^T A)/3 (for a reflected A, ||A||_F / sqrt 3),
+    t = b / lambda. The two sign rules agree
+    for any P = lambda K [R | t]; they differ for a noisy DLT whose A is a reflection
+    (det(A) < 0 with the points in front): the det rule then puts the object behind the
+    camera (a pose that projects the points where they are, mirrored through the camera
+    centre), so solve_pnp passes the centroid.
     """
     M = matmul(inv3(K), P)
     A = M[..., :3]
-    sign = jnp.where(det3(A) < 0, -1.0, 1.0).astype(P.dtype)
+    if centroid is None:
+        sign = jnp.where(det3(A) < 0, -1.0, 1.0).astype(P.dtype)
+    else:
+        depth = jnp.sum(M[..., 2, :3] * centroid, axis=-1) + M[..., 2, 3]
+        sign = jnp.where(depth < 0, -1.0, 1.0).astype(P.dtype)
     A = A * sign[..., None, None]
-    R = nearest_rotation(A, True)
+    R = nearest_rotation(A, True)  # the fast polar factor: exact where det(A) > 0
+    if centroid is not None:  # a reflected A: U diag(1, 1, -1) V^T (LAPACK SVD)
+        R = jnp.where((det3(A) > 0)[..., None, None], R, nearest_rotation(A, False))
     R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=R.dtype))  # rank < 2: no rotation
-    scale = jnp.sum(R * A, axis=(-2, -1)) / 3.0
+    if centroid is not None:  # A ~ 0 (a degenerate solve): the identity, never a reflection
+        R = jnp.where((det3(R) > 0.5)[..., None, None], R, jnp.eye(3, dtype=R.dtype))
+    scale = jnp.sum(R * A, axis=(-2, -1)) / 3.0  # the mean singular value (det(A) > 0)
+    if centroid is not None:  # a reflected A: the RMS singular value
+        rms = jnp.linalg.norm(A, axis=(-2, -1)) / jnp.sqrt(3.0).astype(A.dtype)
+        scale = jnp.where(det3(A) > 0, scale, rms)
     t = sign[..., None] * M[..., 3] / jnp.maximum(scale, _tiny(scale))[..., None]
     return R, t

@@ -118,12 +118,17 @@ def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="invers
     t (...,3), info: the DLT's info (see weighted_dlt_with_info) plus `rmse`, the weighted
     RMS reprojection error in pixels after refinement. Outputs are finite for finite input;
     `info["valid"]` is False for degenerate input (all weights zero, fewer than 6 effective
-    points, coplanar points), where R, t are not to be trusted.
+    points, coplanar points) and for a pose that leaves the points' weighted centroid
+    behind the camera, where R, t are not to be trusted. The DLT's sign is fixed by that
+    centroid (pose_from_projection's cheirality rule), not by det(A).
     """
     dtype = jnp.result_type(uv, xyz, w, K)
     uv, xyz, w, K = (jnp.asarray(a, dtype) for a in (uv, xyz, w, K))
     P, info = weighted_dlt_with_info(uv, xyz, w, method)
-    R, t = pose_from_projection(P, K)
+    sw = jnp.sum(w, axis=-1, keepdims=True)
+    wn = jnp.where(sw > 0, w / jnp.where(sw > 0, sw, 1.0), 1.0 / w.shape[-1])
+    centroid = jnp.sum(wn[..., None] * xyz, axis=-2)
+    R, t = pose_from_projection(P, K, centroid)
     R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=dtype))
     t = jnp.where(jnp.isfinite(t), t, jnp.zeros_like(t))
     if refine_steps > 0:
@@ -132,7 +137,8 @@ def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="invers
         cost = _cost(R, t, uv, xyz, w, K)
     sw = jnp.maximum(jnp.sum(w, axis=-1), jnp.finfo(dtype).tiny)
     rmse = jnp.sqrt(jnp.where(jnp.isfinite(cost), cost, 0.0) / sw)
-    info = {**info, "rmse": rmse, "valid": info["valid"] & jnp.isfinite(cost)}
+    in_front = jnp.sum(R[..., 2, :] * centroid, axis=-1) + t[..., 2] > 0  # cheirality
+    info = {**info, "rmse": rmse, "valid": info["valid"] & jnp.isfinite(cost) & in_front}
     return R, t, info
 
 
