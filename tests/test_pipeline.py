@@ -344,3 +344,15 @@ def test_bop_results_rescored_from_the_files_match_results_csv(demo_run, lmo_tin
     # RANSAC rejects the wrong peak's cluster, PnP on the 8 peaks follows it; both lose the
     # blank window
     assert 0 < counts["max-dlt"][0] < counts["deephmap"][0] == n - 1, counts
+    # undamaged targets, through the same 64 -> 128 rescaling: every window within 5 px,
+    # and within a pixel at the median (ADD's ceiling here is the depth a sub-pixel corner
+    # error allows on an 82 mm object ~1 m away, far below 100%: not pinned)
+    made["hm"] = np.array(corner_heatmaps(np.asarray(made["win"].uv, np.float32),
+                                          made["hm"].shape[1])["heatmaps"])
+    with pytest.warns(UserWarning, match="have no stage-1 model"):
+        ev = harness.evaluate(run, lmo_tiny, "test", methods=["deephmap", "max-dlt"],
+                              progress=False, timings=False)
+    for m in ("deephmap", "max-dlt"):
+        p = ev.objects[2].poses[m]
+        assert p["ok"].all() and (p["proj2d_px"] < 5.0).all(), m
+        assert np.median(p["proj2d_px"]) < 1.0, m
