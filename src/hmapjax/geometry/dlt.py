@@ -157,13 +157,14 @@ def pose_from_projection(P, K, centroid=None):
     A = A * sign[..., None, None]
     R = nearest_rotation(A, True)  # the fast polar factor: exact where det(A) > 0
     if centroid is not None:  # a reflected A: U diag(1, 1, -1) V^T (LAPACK SVD)
-        R = jnp.where((det3(A) > 0)[..., None, None], R, nearest_rotation(A, False))
+        proper = det3(A) > 0
+        R = jnp.where(proper[..., None, None], R, nearest_rotation(A, False))
     R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=R.dtype))  # rank < 2: no rotation
     if centroid is not None:  # A ~ 0 (a degenerate solve): the identity, never a reflection
         R = jnp.where((det3(R) > 0.5)[..., None, None], R, jnp.eye(3, dtype=R.dtype))
     scale = jnp.sum(R * A, axis=(-2, -1)) / 3.0  # the mean singular value (det(A) > 0)
     if centroid is not None:  # a reflected A: the RMS singular value
         rms = jnp.linalg.norm(A, axis=(-2, -1)) / jnp.sqrt(3.0).astype(A.dtype)
-        scale = jnp.where(det3(A) > 0, scale, rms)
+        scale = jnp.where(proper, scale, rms)
     t = sign[..., None] * M[..., 3] / jnp.maximum(scale, _tiny(scale))[..., None]
     return R, t

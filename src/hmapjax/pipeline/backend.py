@@ -147,11 +147,11 @@ def plausible_pose(R, t, A, K, corners, size: int):
     z = x[..., 2]
     front = jnp.isfinite(x).all(-1) & (z > 0)
     zs = jnp.where(front, z, 1.0)
-    uv = jnp.einsum("...ij,...j->...i", A @ K, x / zs[..., None])
+    AK = A @ K  # the window's camera
+    uv = jnp.einsum("...ij,...j->...i", AK, x / zs[..., None])
     uv = uv[..., :2] / jnp.where(jnp.abs(uv[..., 2:]) > 0, uv[..., 2:], 1.0)
     lo, hi = -PLAUSIBLE_MARGIN * size, (1.0 + PLAUSIBLE_MARGIN) * size
     inside = jnp.all((uv >= lo) & (uv <= hi), -1)
-    AK = A @ K
     focal = jnp.sqrt(jnp.abs(jnp.linalg.det(AK[..., :2, :2])))  # window px per unit x/z
     apparent = focal * jnp.linalg.norm(corners[..., 7, :] - corners[..., 0, :], axis=-1) / zs
     sized = (apparent >= size / PLAUSIBLE_SIZE_RATIO) & (apparent <= size * PLAUSIBLE_SIZE_RATIO)
@@ -240,3 +240,24 @@ def run_backend(key, heatmaps, A, K, corners, method: str, *, pg: Net | None = N
 
 
 _plausible = jax.jit(plausible_pose, static_argnums=5)
+
+CHUNK = 16
+"""Windows per back-end call in run_chunked, the last call padded: every split of every
+dataset runs the same compiled shape (compiling the back-end costs far more than a padded
+chunk)."""
+
+
+def run_chunked(key, heatmaps, A, K, corners, method: str, chunk: int = CHUNK,
+                **kwargs) -> list[dict]:
+    """run_backend over windows in chunks of `chunk` (the last padded by repeating its last
+    window, so one compiled shape serves all; chunk i's key fold_in(key, first window))
+    -> the list of per-chunk outputs. kwargs: run_backend's nets and config."""
+    W = len(heatmaps)
+    parts = []
+    for i in range(0, W, chunk):
+        idx = np.minimum(np.arange(i, i + chunk), W - 1)
+        r = run_backend(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
+                        method, **kwargs)
+        n = min(chunk, W - i)
+        parts.append(jax.tree.map(lambda x, n=n: x[:n], r))
+    return parts

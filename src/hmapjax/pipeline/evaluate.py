@@ -29,9 +29,6 @@ from hmapjax.pipeline import backend
 from hmapjax.pipeline.stage1 import to_backend_size
 
 PEAK_MIN_SCORE = 0.1  # a channel whose maximum is below this has no peak (occluded corner)
-CHUNK = 16
-"""Windows per back-end call in deephmap_ransac, the last padded: the harness's chunk
-(pipeline.harness.CHUNK), so both run one compiled program."""
 _solve_pnp = jax.jit(geometry.solve_pnp_with_info, static_argnums=(4, 5))
 """One compiled program (eager, the unrolled solver dispatches hundreds of small ops)."""
 
@@ -130,16 +127,11 @@ def deephmap_ransac(heatmaps, win: Windows, corners, seed: int = 0):
     """DeepHMap's baseline as the harness runs it: pipeline.backend's "deephmap" method
     (each channel's global max, the hypothesis pool around it, baselines.ransac_pnp:
     RANSAC_DEFINITION) on heatmaps (W,S,S,8) of win's windows, resized to BACKEND_SIZE
-    first (stage1.to_backend_size). CHUNK windows per call, the keys those of
-    harness.run_method (fold_in(PRNGKey(seed), first window)): the same heatmaps give the
-    harness's poses. -> {R (W,3,3), t (W,3), valid (W,)} (valid: the back-end's ok)."""
+    first (stage1.to_backend_size), through backend.run_chunked as the harness: the same
+    heatmaps give the harness's poses. -> {R (W,3,3), t (W,3), valid (W,)} (valid: the
+    back-end's ok)."""
     hm, A = to_backend_size(jnp.asarray(heatmaps, jnp.float32), jnp.asarray(win.A, jnp.float32))
-    key, W, parts = jax.random.PRNGKey(seed), len(win.A), []
-    for i in range(0, W, CHUNK):
-        idx = np.minimum(np.arange(i, i + CHUNK), W - 1)
-        r = backend.run_backend(jax.random.fold_in(key, i), hm[idx], A[idx], win.K[idx],
-                                corners, "deephmap")
-        parts.append({k: r[k][:min(CHUNK, W - i)] for k in ("R", "t", "ok")})
+    parts = backend.run_chunked(jax.random.PRNGKey(seed), hm, A, win.K, corners, "deephmap")
     return {"R": np.concatenate([p["R"] for p in parts]),
             "t": np.concatenate([p["t"] for p in parts]),
             "valid": np.concatenate([p["ok"] for p in parts])}

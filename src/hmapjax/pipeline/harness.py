@@ -28,9 +28,6 @@ from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.estimator import Estimator, check_image_camera
 from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
 
-CHUNK = 16
-"""Windows per back-end call, the last call padded: every split of every dataset runs the
-same compiled shape (compiling the back-end costs far more than a padded chunk)."""
 AUC_MAX_M = 0.1
 """VOCap's threshold: ADD-S AUC over [0, 0.1 m] (YCB-Video, PoseCNN)."""
 
@@ -168,10 +165,10 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
         pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
         for m in tqdm(methods, desc=f"obj {obj_id} methods", leave=False,
                       disable=not progress):
-            run_method(est, m, obj_id, key, hm[:CHUNK], A[:CHUNK], win.K[:CHUNK], corners,
-                       CHUNK)  # compile and warm up: the times below are steady-state
+            run_method(est, m, obj_id, key, hm[:be.CHUNK], A[:be.CHUNK], win.K[:be.CHUNK],
+                       corners, be.CHUNK)  # compile and warm up: the times below are steady-state
             t1 = time.perf_counter()
-            parts = run_method(est, m, obj_id, key, hm, A, win.K, corners, CHUNK)
+            parts = run_method(est, m, obj_id, key, hm, A, win.K, corners, be.CHUNK)
             ms = 1e3 * (time.perf_counter() - t1) / W
             R = np.concatenate([p["R"] for p in parts])
             t = np.concatenate([p["t"] for p in parts])
@@ -197,17 +194,9 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
 
 def run_method(est: Estimator, method: str, obj_id: int, key, heatmaps, A, K, corners,
                chunk: int):
-    """run_backend over windows in chunks of `chunk` (the last one padded by repeating its
-    last window, so one compiled shape serves all) -> the list of per-chunk outputs."""
-    W = len(heatmaps)
-    parts = []
-    for i in range(0, W, chunk):
-        idx = np.minimum(np.arange(i, i + chunk), W - 1)
-        r = be.run_backend(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
-                           method, config=est.config, **est.nets(obj_id, method))
-        n = min(chunk, W - i)
-        parts.append(jax.tree.map(lambda x, n=n: x[:n], r))
-    return parts
+    """backend.run_chunked with obj_id's learned stages -> the list of per-chunk outputs."""
+    return be.run_chunked(key, heatmaps, A, K, corners, method, chunk, config=est.config,
+                          **est.nets(obj_id, method))
 
 
 def _device() -> str:
