@@ -89,7 +89,7 @@ RECIPES = {
     "p32-s4": ("demo-s5", P32S4, False),
     "p32-s4-corner": ("demo-s5", {**P32S4, "heatmap.arch.corner_head": True,
                                   "heatmap.corner_weight": 300.0}, False),
-    "p32-s4-sigma": ("demo-s5", {**P32S4, "heatmap.sigma_start": 12.0,
+    "p32-s4-sigma": ("demo-s5", {**P32S4, "heatmap.sigma_start_at_128": 24.0,
                                  "heatmap.sigma_steps": 1500}, False),
     "p32-s4-lr5e-3": ("demo-s5", {**P32S4, "optimizer.learning_rate": 5e-3}, False),
     "p32-s4-photometric": ("demo-s5", {**P32S4, "heatmap.augment": "photometric"}, False),

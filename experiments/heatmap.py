@@ -121,7 +121,17 @@ def get_config(arg=None):
         c.optimizer.warmup_steps = 2
         c.heatmap.pool_size, c.heatmap.eval_windows, c.heatmap.eval_patches = 16, 4, 16
         c.progress = False
+    if arg not in ("paper", "paper-fast"):  # the 64 px windows' recipes
+        c.heatmap.sigma_at_128 = CPU_SIGMA_AT_128
     return c
+
+
+CPU_SIGMA_AT_128 = 8.0
+"""The 64 px recipes' target sigma: 4 px in their 64 px window, i.e. 8 px of a 128 px window,
+twice the paper's relative width (scales.SIGMA_PX = 4 at 128 = 2 px at 64; the 128 px
+configs `paper` / `paper-fast` keep it). Kept from session 6, whose recipe was chosen with
+targets of 4 window px; the paper's 2 px at 64 is not measured with this recipe. Every
+report states the effective values (scales.describe)."""
 
 
 FAST_STEPS = 5000

@@ -15,6 +15,7 @@ from flax import nnx
 from hmapjax import cli
 from hmapjax.data.heatmaps import corner_heatmaps
 from hmapjax.models.hourglass import heatmap_loss
+from hmapjax.scales import at_size
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -61,7 +62,8 @@ def test_heatmap_batches_match_their_pool(lmo_tiny, tmp_path):
     loss, _ = task.loss(task.init_model(c, nnx.Rngs(0)), b, None)
     assert np.isfinite(float(loss))
     # A perfect prediction of the kept patches' targets scores zero.
-    t = corner_heatmaps(b["uv"], task.net.heatmap_size, c.heatmap.sigma)
+    t = corner_heatmaps(b["uv"], task.net.heatmap_size,
+                        at_size(c.heatmap.sigma_at_128, task.net.heatmap_size))
     perfect = jnp.where(b["keep"][:, None, None, None], t["heatmaps"], 0.0)
     assert float(heatmap_loss(perfect, t["heatmaps"], b["keep"], t["inside"])) == 0.0
 
@@ -89,9 +91,12 @@ def test_canvas_loss_against_a_numpy_reference():
         def __call__(self, patches, offsets, train, scale=None, aux=False):
             return jnp.asarray(pred), {}
 
+    # the recipe's targets: 4 px in its 64 px window (8 px at 128, scales.at_size)
+    sigma = at_size(c.heatmap.sigma_at_128, 64)
+    assert sigma == 4.0
     batch = {"patches": jnp.zeros((B, 32, 32, 3)), "offsets": jnp.asarray(offsets),
              "uv": jnp.asarray(uv), "keep": jnp.asarray(keep),
-             "sigma": jnp.full((B,), c.heatmap.sigma, jnp.float32)}
+             "sigma": jnp.full((B,), sigma, jnp.float32)}
     loss, _ = task.loss(Fake(), batch, None)
     margin = (96 - 32) // 2
     want = 0.0
@@ -103,8 +108,8 @@ def test_canvas_loss_against_a_numpy_reference():
             in_window = np.all((uv[i, k] >= -0.5) & (uv[i, k] < 63.5))
             q = (uv[i, k] - origin + 0.5) / 4 - 0.5  # canvas pixels at stride 4
             if keep[i] and in_window and np.all((q >= -0.5) & (q < 23.5)):
-                gu = np.exp(-((grid - q[0]) ** 2) / (2 * (c.heatmap.sigma / 4) ** 2))
-                gv = np.exp(-((grid - q[1]) ** 2) / (2 * (c.heatmap.sigma / 4) ** 2))
+                gu = np.exp(-((grid - q[0]) ** 2) / (2 * (sigma / 4) ** 2))
+                gv = np.exp(-((grid - q[1]) ** 2) / (2 * (sigma / 4) ** 2))
                 t[..., k] = np.outer(gv / gv.max(), gu / gu.max())
         w = 1.0 + c.heatmap.fg_weight * t
         want += np.sum(w * (pred[i] - t) ** 2)

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmapjax.geometry.camera import project, transform
+from hmapjax.scales import FPS_RADIUS_PX
 
 
 def _float(x):
@@ -65,6 +66,20 @@ def proj2d(R_e, t_e, R_g, t_g, pts, K):
     """
     d = project(pts, R_e, t_e, K) - project(pts, R_g, t_g, K)
     return jnp.mean(jnp.linalg.norm(d, axis=-1), axis=-1)
+
+
+def proj2d_sym(R_e, t_e, R_g, t_g, pts, K, sym_R, sym_t, chunk=32):
+    """2D projection error of a symmetric object: the smallest proj2d against the GT pose's
+    symmetric equivalents (R_g S_k, R_g o_k + t_g), so a pose that looks like the GT scores
+    as it. BOP's MSPD minimises over the same equivalents (with the max over points; this
+    keeps proj's mean). sym_R (M,3,3), sym_t (M,3): geometry.symmetry.symmetry_transforms
+    (the identity alone gives proj2d); ``chunk`` equivalents at a time. -> (...,)."""
+
+    def one(s):
+        S, o = s
+        return proj2d(R_e, t_e, R_g @ S, jnp.einsum("...ij,j->...i", R_g, o) + t_g, pts, K)
+
+    return jnp.min(jax.lax.map(one, (sym_R, sym_t), batch_size=chunk), axis=0)
 
 
 def add_correct(err, diameter, k=0.1):
@@ -129,7 +144,7 @@ def accuracy_curve(errors, thresholds, mask=None):
     return jnp.sum(below, axis=-1).astype(errors.dtype) / n
 
 
-def selection_correct(sel_uv, gt_uv, radius=10.0):
+def selection_correct(sel_uv, gt_uv, radius=FPS_RADIUS_PX):
     """Whether each channel's selected projection lies within ``radius`` px (<=) of the GT.
 
     DeepHMap++ sec. 4.2. sel_uv, gt_uv (...,C,2) -> bool (...,C). Non-finite selections
@@ -138,7 +153,7 @@ def selection_correct(sel_uv, gt_uv, radius=10.0):
     return jnp.linalg.norm(sel_uv - gt_uv, axis=-1) <= radius
 
 
-def false_projection_selections(sel_uv, gt_uv, radius=10.0, mask=None):
+def false_projection_selections(sel_uv, gt_uv, radius=FPS_RADIUS_PX, mask=None):
     """False projection selections per 100 channels (DeepHMap++ sec. 4.2).
 
     sel_uv, gt_uv (...,C,2); mask (...,C) bool excludes channels where False. Aggregates

@@ -49,6 +49,13 @@ class ModelInfo:
         """Whether the object has any discrete or continuous symmetry."""
         return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
 
+    def symmetry_transforms(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R (M,3,3), t (M,3)): geometry.symmetry.symmetry_transforms of this model, the
+        identity first (M = 1 for an asymmetric one)."""
+        from hmapjax.geometry.symmetry import symmetry_transforms  # this module needs no JAX
+
+        return symmetry_transforms(self.symmetries_discrete, self.symmetries_continuous)
+
     @property
     def corners(self) -> np.ndarray:
         """(8,3) mm box corners ``mins + bits * sizes`` in CORNER_BITS order."""

@@ -16,6 +16,7 @@ from hmapjax.data.windows import WINDOW_SIZE
 from hmapjax.geometry.box import box_corners
 from hmapjax.geometry.camera import crop_intrinsics, project, transform
 from hmapjax.geometry.so3 import sample_view_sphere
+from hmapjax.scales import POOL_RADIUS_PX, SIGMA_PX
 
 # LineMOD's camera and working distances (mm): the default scene these sets imitate.
 LINEMOD_K = ((572.4114, 0.0, 325.2611), (0.0, 573.57043, 242.04899), (0.0, 0.0, 1.0))
@@ -62,8 +63,8 @@ the classes are not too unbalanced for the balanced BCE, and the mean of a clust
 inliers is an unbiased estimate of the projection (the tau-disc lies inside the POI for
 peak jitter up to R - tau = 5 px)."""
 
-CONFIDENCE_SIGMA = 4.0
-"""Width (px) of the synthetic heatmap confidence exp(-d^2 / (2 sigma^2)), d the distance to
+CONFIDENCE_SIGMA = SIGMA_PX
+"""Width (px at 128) of the synthetic heatmap confidence exp(-d^2 / (2 sigma^2)), d the distance to
 the (jittered) peak: the GT heatmaps' sigma (data.heatmaps.SIGMA). CorrNet ignores it by
 default (CorrNetConfig.use_confidence)."""
 
@@ -185,7 +186,7 @@ def _corrnet_set(key, batch, corners, K, distance, window_scale, radius, n_per_c
 
 def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINEMOD_K,
                             distance=LINEMOD_DISTANCE, window_size=WINDOW_SIZE,
-                            window_scale=WINDOW_SCALE, radius=10.0, n_per_channel=60,
+                            window_scale=WINDOW_SCALE, radius=POOL_RADIUS_PX, n_per_channel=60,
                             peak_noise_px=2.0, noise_px=0.3, wrong_peak_fraction=0.1,
                             wrong_peak_px=WRONG_PEAK_PX, random_fraction=0.1,
                             tau_px=TAU_PX):

@@ -35,6 +35,7 @@ from hmapjax.data.windows import (
     window_affine,
 )
 from hmapjax.geometry import crop_intrinsics, exp_map, look_at, project
+from hmapjax.geometry.symmetry import canonical_pose
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,9 @@ class CropConfig:
     windows.DEFAULT_SCALE = 1.5, which keeps ~97% of the corners inside) and centre shift
     as a fraction of the side, like a detector's box error (DeepHMap uses the GT box at
     test time on LineMOD; the jitter keeps the network from learning a fixed scale).
+    canonical_symmetry: a symmetric object's corner targets come from the canonical
+    equivalent of its pose (geometry/symmetry.py; corner_targets); False: from the raw
+    GT pose, the ambiguous targets (kept to measure the difference).
     """
 
     size: int = WINDOW_SIZE
@@ -60,6 +64,7 @@ class CropConfig:
     max_inplane_cut: float = 45.0
     scale_jitter: tuple[float, float] = (1.35, 1.65)
     shift_jitter: float = 0.05
+    canonical_symmetry: bool = True
 
 
 def fibonacci_views(n, min_elevation_deg, max_elevation_deg):
@@ -86,12 +91,25 @@ def _silhouette_bbox(uv):
     return jnp.concatenate([lo, hi - lo + 1.0])
 
 
+def corner_targets(corners, R, t, K, A=None, sym=None):
+    """Window px (...,8,2) of the box corners: projected with K (...,3,3) at the pose R, t,
+    or, for a symmetric object (sym = its symmetry_transforms, M > 1), at the pose's
+    canonical equivalent (geometry.symmetry.canonical_pose, which A, the image -> window
+    affine, tells the window's in-plane rotation); then mapped by A when given (K is the
+    image's camera) or not (K is the window's)."""
+    if sym is not None:
+        R, t, _ = canonical_pose(R, t, *sym, A)
+    uv = project(corners, R, t, K)
+    return uv if A is None else image_to_window(uv, A)
+
+
 @partial(jax.jit, static_argnames=("cfg",))
-def rendered_crop(key, mesh, vertices, corners, view, K, cfg: CropConfig):
+def rendered_crop(key, mesh, vertices, corners, view, K, cfg: CropConfig, sym=None):
     """One crop of the object rendered from view direction `view` (3,): dict(image
     (S,S,3) float32 in [0,1], mask (S,S) bool (visible object pixels), uv (8,2) corners in
     window px, K (3,3) the window's camera, A (3,3) image -> window pixels, R, t the pose,
-    truncated (renderer's count of cut triangles, 0 when the crop is exact))."""
+    truncated (renderer's count of cut triangles, 0 when the crop is exact)). sym: the
+    object's symmetry_transforms, for canonical targets (corner_targets), or None."""
     k_r, k_roll, k_box, k_bg, k_light, k_amb = jax.random.split(key, 6)
     centre = corners.mean(0)
     dist = jax.random.uniform(k_r, (), jnp.float32, *cfg.distance)
@@ -108,16 +126,18 @@ def rendered_crop(key, mesh, vertices, corners, view, K, cfg: CropConfig):
     out = render(mesh, R, t, Kw, cfg.size, cfg.size, light, ambient=ambient, extra_tiles=0)
     mask = out["instance"] == 0
     image = jnp.where(mask[..., None], out["rgb"], background(k_bg, cfg.size, cfg.size))
-    return {"image": image, "mask": mask, "uv": project(corners, R, t, Kw), "K": Kw,
+    return {"image": image, "mask": mask, "uv": corner_targets(corners, R, t, Kw, sym=sym),
+            "K": Kw,
             "A": window_affine(box, cfg.size), "R": R, "t": t, "truncated": out["truncated"]}
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def frame_crop(key, rgb, mask_visib, bbox, R, t, K, corners, cfg: CropConfig):
+def frame_crop(key, rgb, mask_visib, bbox, R, t, K, corners, cfg: CropConfig, sym=None):
     """One crop cut from a frame: rgb (H,W,3) float in [0,1], mask_visib (H,W) bool, bbox
     (4,) BOP bbox_obj, the GT R, t and the frame's K -> the dict of rendered_crop, whose K
     is the window's camera before the in-plane rotation (a rotation about the window
-    centre is not a pinhole camera unless the principal point is there); use uv."""
+    centre is not a pinhole camera unless the principal point is there); use uv. sym: as
+    rendered_crop's."""
     k_box, k_rot, k_bg = jax.random.split(key, 3)
     box = _jittered_box(k_box, bbox, cfg)
     angle = jnp.radians(cfg.max_inplane_cut) * jax.random.uniform(k_rot, (), jnp.float32, -1, 1)
@@ -125,7 +145,7 @@ def frame_crop(key, rgb, mask_visib, bbox, R, t, K, corners, cfg: CropConfig):
     image = warp_affine(rgb, A, size=cfg.size)
     mask = warp_affine(mask_visib[..., None].astype(jnp.float32), A, size=cfg.size)[..., 0] > 0.5
     image = jnp.where(mask[..., None], image, background(k_bg, cfg.size, cfg.size))
-    uv = image_to_window(project(corners, R, t, K), A)
+    uv = corner_targets(corners, R, t, K, A, sym)
     return {"image": image, "mask": mask, "uv": uv, "K": crop_intrinsics(K, box, cfg.size),
             "A": A, "R": R, "t": t, "truncated": jnp.int32(0)}
 
@@ -155,11 +175,20 @@ def load_object_frames(dataset_dir, obj_id: int, split: str = "train", max_frame
     return {k: jnp.asarray(v, jnp.float32 if k != "mask_visib" else bool) for k, v in out.items()}
 
 
+def target_symmetries(model, canonical: bool = True):
+    """The symmetry transforms corner_targets takes for `model` (float32 arrays), or None
+    for an asymmetric model or canonical=False (raw GT poses)."""
+    if not (canonical and model.symmetric):
+        return None
+    R, t = model.symmetry_transforms()
+    return jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)
+
+
 # Jitted batches (not a bare vmap) so that repeated calls with the same shapes reuse one
 # compiled program instead of re-tracing the renderer.
-_rendered_batch = jax.jit(jax.vmap(rendered_crop, (0, None, None, None, 0, None, None)),
+_rendered_batch = jax.jit(jax.vmap(rendered_crop, (0, None, None, None, 0, None, None, None)),
                           static_argnums=(6,))
-_frame_batch = jax.jit(jax.vmap(frame_crop, (0, 0, 0, 0, 0, 0, 0, None, None)),
+_frame_batch = jax.jit(jax.vmap(frame_crop, (0, 0, 0, 0, 0, 0, 0, None, None, None)),
                        static_argnums=(8,))
 
 
@@ -173,18 +202,19 @@ def stage1_batch(key, n: int, mesh, model, frames, cfg: CropConfig = CropConfig(
     views = jnp.asarray(fibonacci_views(cfg.n_views, *cfg.elevation))
     corners = jnp.asarray(model.corners, jnp.float32)
     K = jnp.asarray(frames["K"][0] if frames is not None else _LINEMOD_K, jnp.float32)
+    sym = target_symmetries(model, cfg.canonical_symmetry)
     parts = []
     if n_syn:
         vi = jax.random.randint(k_view, (n_syn,), 0, cfg.n_views)
         verts = jnp.asarray(model.vertices, jnp.float32)
         parts.append(_rendered_batch(jax.random.split(k_syn, n_syn), mesh, verts, corners,
-                                     views[vi], K, cfg))
+                                     views[vi], K, cfg, sym))
     if n - n_syn:
         fi = jax.random.randint(k_frame, (n - n_syn,), 0, frames["rgb"].shape[0])
         f = {k: v[fi] for k, v in frames.items()}
         parts.append(_frame_batch(jax.random.split(k_cut, n - n_syn), f["rgb"],
                                   f["mask_visib"], f["bbox"], f["R"], f["t"], f["K"], corners,
-                                  cfg))
+                                  cfg, sym))
     out = {k: jnp.concatenate([p[k] for p in parts]) for k in parts[0]}
     out["synthetic"] = jnp.arange(n) < n_syn
     return out

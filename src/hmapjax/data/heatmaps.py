@@ -12,9 +12,11 @@ import jax
 import jax.numpy as jnp
 
 from hmapjax.data.windows import WINDOW_SIZE
+from hmapjax.scales import SIGMA_PX
 
-SIGMA = 4.0
-"""Standard deviation in window pixels of the target Gaussians (the paper does not give it).
+SIGMA = SIGMA_PX
+"""Standard deviation in pixels of a 128 px window (scales.SIGMA_PX; a window of another side
+scales it, scales.at_size) of the target Gaussians (the paper does not give it).
 It is tied to the back-end's 10 px radii in a 128 px window: the POI radius R = 10 px
 (hypotheses are drawn within R of the selected peak) and the 10 px FPS criterion. With
 sigma = 4, R = 2.5 sigma: the disc of radius R holds 96% of a Gaussian's mass, and the

@@ -42,6 +42,7 @@ from hmapjax.data import bop
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
+from hmapjax.scales import REFERENCE_SIZE, describe
 
 STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
                "corrnet_nocc": "corrnet"}
@@ -64,6 +65,7 @@ class Stage1:
     mode: str
     workdir: str = ""
     step: int = 0
+    sigma_at_128: float | None = None  # its targets' std at 128 px (scales; None: unknown)
 
     @property
     def size(self) -> int:
@@ -80,6 +82,11 @@ class Estimator:
     config: be.BackendConfig = field(default_factory=be.BackendConfig)
     sources: dict = field(default_factory=dict)  # stage -> "workdir @ step"
     boxes: dict = field(default_factory=dict)  # "corrnet" / "corrnet_nocc" -> [(wd, box)]
+
+    def scales(self, obj_id: int) -> str:
+        """The effective pixel scales of obj_id's stages (scales.describe), for reports."""
+        s1 = self.stage1[obj_id]
+        return describe(s1.size, s1.sigma_at_128, self.config.radius)
 
     # -- loading ----------------------------------------------------------------------------
     @classmethod
@@ -98,7 +105,7 @@ class Estimator:
             model, step, cfg = _restore(wd, "heatmap")
             hc = cfg["heatmap"]
             s1[int(obj_id)] = Stage1(be.Net.of(model, model.config), int(hc["eval_patches"]),
-                                     hc["eval_mode"], str(wd), step)
+                                     hc["eval_mode"], str(wd), step, _sigma_at_128(hc, model))
             sources[f"stage1/obj_{int(obj_id):06d}"] = f"{wd} @ step {step}"
             if int(obj_id) not in info:
                 root = Path(hc["dataset"])
@@ -304,6 +311,16 @@ def _fmt(box) -> str:
     b = np.asarray(box)
     return (f"(mins {tuple(round(float(x), 2) for x in b[:3])}, sizes "
             f"{tuple(round(float(x), 2) for x in b[3:])} mm)")
+
+
+def _sigma_at_128(hc: dict, model) -> float | None:
+    """A stage-1 run's target sigma at 128 px: its config's sigma_at_128, or for a run from
+    before that key, its `sigma` (px of its own window) rescaled."""
+    if "sigma_at_128" in hc:
+        return float(hc["sigma_at_128"])
+    if "sigma" in hc:
+        return float(hc["sigma"]) * REFERENCE_SIZE / model.config.heatmap_size
+    return None
 
 
 def _read_config(workdir) -> dict:

@@ -25,6 +25,7 @@ from hmapjax.data import bop
 from hmapjax.data.heatmaps import global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
 from hmapjax.geometry.pnp import REFINE_STEPS
+from hmapjax.geometry.symmetry import canonical_pose
 from hmapjax.pipeline import backend
 from hmapjax.pipeline.stage1 import to_backend_size
 
@@ -52,11 +53,17 @@ class Windows:
 def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = 128,
                    scale: float = DEFAULT_SCALE, min_visib: float = 0.1, max_windows=None):
     """Every instance of obj_id in the split at least min_visib visible (BOP19's targets),
-    cut as windows. Raises BOPFormatError naming the split when there is none, and naming
+    cut as windows; uv are the corners of the GT pose, or for a symmetric object of its
+    canonical equivalent (geometry/symmetry.py: the targets stage 1 learns), R and t the
+    GT pose as annotated. Raises BOPFormatError naming the split when there is none, and naming
     the rgb file and both sizes for an image whose size is not camera.json's (without a
     camera.json: not that of the first image cut in its scene)."""
     root = Path(dataset_dir)
-    corners = bop.load_models(root / "models", [obj_id])[obj_id].corners
+    info = bop.load_models_info(root / "models" / "models_info.json")
+    if obj_id not in info:
+        raise bop.BOPFormatError(f"{root / 'models' / 'models_info.json'}: no object {obj_id}")
+    info = info[obj_id]
+    corners = info.corners
     cam = bop.load_camera(root) if (root / "camera.json").exists() else None
     seen = {}  # scene dir -> (width, height, file name) of its first image cut, if no camera.json
     rows = []
@@ -76,7 +83,13 @@ def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = 12
                      (int(sdir.name), im.im_id, gi)))
     A = np.stack([r[1] for r in rows]).astype(np.float64)
     K, R, t = (np.stack([r[i] for r in rows]) for i in (2, 3, 4))
-    uv_img = np.stack([_project(corners, R[i], t[i], K[i]) for i in range(len(rows))])
+    R_c, t_c = R, t
+    if info.symmetric:  # the targets stage 1 was trained on (data.crops.corner_targets)
+        sym = [jnp.asarray(a, jnp.float32) for a in info.symmetry_transforms()]
+        R_c, t_c, _ = jax.device_get(canonical_pose(
+            jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32), *sym,
+            jnp.asarray(A, jnp.float32)))
+    uv_img = np.stack([_project(corners, R_c[i], t_c[i], K[i]) for i in range(len(rows))])
     uv = uv_img @ A[:, :2, :2].transpose(0, 2, 1) + A[:, None, :2, 2]
     return Windows(jnp.stack([r[0] for r in rows]), A, K, R, t, uv,
                    np.array([r[5] for r in rows]), [r[6] for r in rows])
@@ -139,10 +152,16 @@ def deephmap_ransac(heatmaps, win: Windows, corners, seed: int = 0):
 
 def pose_scores(R, t, valid, win: Windows, model) -> dict:
     """2-D projection error (px) and ADD or ADI (mm) per window, and the accuracies at
-    5 px and 0.1 diameter (sec. 4.1; ADI for symmetric objects, as ADD(-S))."""
+    5 px and 0.1 diameter (sec. 4.1; for symmetric objects ADI, as ADD(-S), and the 2-D
+    error against the nearest symmetric equivalent of the GT pose, metrics.proj2d_sym)."""
     pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
     args = [jnp.asarray(a, jnp.float32) for a in (R, t, win.R, win.t)]
-    p2d = np.asarray(metrics.proj2d(*args, pts, jnp.asarray(win.K, jnp.float32)))
+    K = jnp.asarray(win.K, jnp.float32)
+    if model.symmetric:
+        sym = [jnp.asarray(a, jnp.float32) for a in model.symmetry_transforms()]
+        p2d = np.asarray(metrics.proj2d_sym(*args, pts, K, *sym))
+    else:
+        p2d = np.asarray(metrics.proj2d(*args, pts, K))
     err3d = np.asarray((metrics.adi if model.symmetric else metrics.add)(*args, pts))
     ok = np.asarray(valid, bool)
     p2d = np.where(ok, p2d, np.inf)

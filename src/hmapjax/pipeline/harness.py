@@ -64,6 +64,7 @@ class Evaluation:
     ycbv_style: bool
     device: str
     timings_ms: dict = field(default_factory=dict)  # stage_timings of the first window
+    scales: dict = field(default_factory=dict)  # obj_id -> Estimator.scales line
 
 
 def check_dataset(root: Path, split: str) -> None:
@@ -144,7 +145,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
             be.check_method(m, est.methods_for_object(obj_id))
     models = bop.load_models(root / "models", todo)
     key = jax.random.PRNGKey(seed)
-    results = {}
+    results, scales = {}, {}
     for obj_id in tqdm(todo, desc="eval objects", disable=not progress):
         s1 = est.stage1[obj_id]
         win = oracle_windows(root, obj_id, split, size=s1.size, max_windows=max_windows)
@@ -185,11 +186,12 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                             "probs": (np.asarray(parts[0]["selection"]["probs"][:keep_heatmaps])
                                       if "probs" in parts[0]["selection"] else None)}
         results[obj_id] = res
+        scales[obj_id] = est.scales(obj_id)
         if timings and len(results) == 1:
             stage_ms = stage_timings(est, obj_id, win.images[0], win.A[0], win.K[0])
     return Evaluation(root.name, str(root), split, str(run_dir), methods, results, models,
                       skipped, est.sources, "ycbv" in root.name.lower(), _device(),
-                      stage_ms if timings else {})
+                      stage_ms if timings else {}, scales)
 
 
 def run_method(est: Estimator, method: str, obj_id: int, key, heatmaps, A, K, corners,

@@ -26,9 +26,11 @@ import jax
 import jax.numpy as jnp
 
 from hmapjax.data.windows import window_to_image
+from hmapjax.scales import POOL_RADIUS_PX
 
-RADIUS_PX = 10.0
-"""POI radius R in window pixels (paper fig. 7: accuracy saturates at 10 px)."""
+RADIUS_PX = POOL_RADIUS_PX
+"""POI radius R in pixels of the back-end's 128 px window (scales.POOL_RADIUS_PX; paper
+fig. 7: accuracy saturates at 10 px)."""
 N_PER_CHANNEL = 60
 """Samples per channel N_ch (fig. 7: going from 60 to 80 or more barely changes accuracy);
 8 * 60 = 480 correspondences."""

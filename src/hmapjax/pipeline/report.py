@@ -34,6 +34,7 @@ from hmapjax.metrics import false_projection_selections, paired_bootstrap
 from hmapjax.pipeline.backend import METHODS
 from hmapjax.pipeline.baselines import RANSAC_DEFINITION, RANSAC_NAME
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
+from hmapjax.scales import FPS_RADIUS_PX
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -105,7 +106,8 @@ def false_selections(sel_uv, uv_gt, size=BACKEND_SIZE) -> float:
     occluded ones inside it are (the paper's point)."""
     inside = corner_inside(jnp.asarray(uv_gt, jnp.float32), size)
     return float(false_projection_selections(jnp.asarray(sel_uv, jnp.float32),
-                                             jnp.asarray(uv_gt, jnp.float32), 10.0, inside))
+                                             jnp.asarray(uv_gt, jnp.float32), FPS_RADIUS_PX,
+                                             inside))
 
 
 def definitions(methods) -> list[str]:
@@ -127,6 +129,7 @@ def markdown_table(rows, ev) -> str:
                      + " | ".join(f"{100 * x[c]:.1f}%" for c in cols)
                      + f" | {x['fps']:.1f} | {x['ms_per_window']:.1f} |")
     notes = definitions(dict.fromkeys(x["method"] for x in rows))
+    notes += [f"Scales, object {o}: {s}." for o, s in getattr(ev, "scales", {}).items()]
     return "\n".join(lines + ([""] + notes if notes else []))
 
 

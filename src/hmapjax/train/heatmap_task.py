@@ -40,6 +40,7 @@ from hmapjax.models.hourglass import (
 from hmapjax.pipeline import evaluate as ev
 from hmapjax.pipeline.baselines import RANSAC_NAME
 from hmapjax.pipeline.stage1 import merged_heatmaps
+from hmapjax.scales import SIGMA_PX, at_size
 
 
 def heatmap_defaults() -> ml_collections.ConfigDict:
@@ -50,12 +51,15 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
     obj_id: the object (stage 1 is object-specific, sec. 3.4); pool_size / pool_seed /
     synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper); max_inplane:
     the rendered crops' in-plane rotation range (deg, data.crops.CropConfig);
+    canonical_symmetry: a symmetric object's targets from its canonical pose
+    (geometry/symmetry.py; False: the raw GT pose's, ambiguous; CropConfig);
     patches_per_window: patches of one window in a batch (batch_size patches per step);
-    sigma (px), min_object_fraction: targets; augment: models.augment config name;
+    sigma_at_128, min_object_fraction: targets, their std in px of a 128 px window
+    (scales.at_size converts it to the net's window; the paper's: scales.SIGMA_PX); augment: models.augment config name;
     crop_side / crop_steps: the crop-size curriculum (0: off): each patch is a square of
     side U[m - crop_spread (m - P), m] resampled to P x P, m falling linearly from
-    crop_side to P over crop_steps steps, then plain cuts; sigma_start / sigma_steps:
-    target sigma falling linearly from sigma_start to sigma (0: off); heatmap_weight: of
+    crop_side to P over crop_steps steps, then plain cuts; sigma_start_at_128 / sigma_steps:
+    target sigma falling linearly from sigma_start_at_128 to sigma_at_128 (0: off); heatmap_weight: of
     the heatmap loss; corner_weight: of the corner head's smooth-L1 loss (needs
     arch.corner_head); teacher_weight / feature_weight: with a window teacher
     (arch.teacher_widths), the weight of its own heatmap loss on the whole windows and of
@@ -67,9 +71,9 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
         model="tiny", arch=ml_collections.ConfigDict(), dataset="runs/data/lm-tiny-30",
         synth_preset="lm-tiny", synth_frames=30,
         synth_seed=0, obj_id=2, pool_size=2048, pool_seed=0, synthetic_fraction=0.5,
-        max_inplane=180.0,
-        patches_per_window=8, sigma=4.0, min_object_fraction=0.25, augment="default",
-        fg_weight=0.0, crop_side=0, crop_steps=0, crop_spread=1.0, sigma_start=0.0,
+        max_inplane=180.0, canonical_symmetry=True,
+        patches_per_window=8, sigma_at_128=SIGMA_PX, min_object_fraction=0.25, augment="default",
+        fg_weight=0.0, crop_side=0, crop_steps=0, crop_spread=1.0, sigma_start_at_128=0.0,
         sigma_steps=0,
         heatmap_weight=1.0, corner_weight=0.0, teacher_weight=0.0, feature_weight=0.0,
         eval_patches=64, eval_mode="grid", eval_windows=40, eval_splits=("val",),
@@ -106,7 +110,8 @@ class HeatmapTask:
             pool = load_pool(path, size)
         else:
             cfg = CropConfig(size=size, synthetic_fraction=hc.synthetic_fraction,
-                             max_inplane=hc.max_inplane)
+                             max_inplane=hc.max_inplane,
+                             canonical_symmetry=bool(hc.canonical_symmetry))
             pool = build_crop_pool(root, hc.obj_id, hc.pool_size, cfg, seed=hc.pool_seed,
                                    progress=config.progress)
             save_pool(path, pool)
@@ -143,9 +148,11 @@ class HeatmapTask:
         flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in p.items()}
         uv = jnp.repeat(self.pool["uv"][idx], n, axis=0)
         B = uv.shape[0]
-        sigma = hc.sigma
-        if hc.sigma_start:
-            sigma = hc.sigma + (hc.sigma_start - hc.sigma) * _ramp(step, hc.sigma_steps)
+        size = self.net.heatmap_size
+        sigma = at_size(hc.sigma_at_128, size)
+        if hc.sigma_start_at_128:
+            start = at_size(hc.sigma_start_at_128, size)
+            sigma = sigma + (start - sigma) * _ramp(step, hc.sigma_steps)
         out = {"patches": flat["patches"], "offsets": flat["offsets"], "uv": uv,
                "keep": patch_target_mask(flat["object_fraction"], hc.min_object_fraction),
                "sigma": jnp.broadcast_to(jnp.float32(sigma), (B,))}
@@ -204,7 +211,8 @@ class HeatmapTask:
 def pool_file(hc, size: int) -> str:
     """The crop pool's cache file name: every setting the pool depends on."""
     return (f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}_syn{hc.synthetic_fraction:g}"
-            f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}.npz")
+            f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}"
+            f"{'_canon' if hc.canonical_symmetry else '_raw'}.npz")
 
 
 def stage1_net_config(hc) -> HourglassConfig:
@@ -242,7 +250,7 @@ def score_windows(heatmaps, win, model, size, prefix=""):
     pool, evaluate.deephmap_ransac) accuracies (5 px 2-D projection, 0.1 d ADD(-S))."""
     p = f"{prefix}/" if prefix else ""
     err = ev.peak_errors(heatmaps, win, size)
-    out = {f"{p}peak_err_px": float(np.nanmedian(err))}
+    out = {f"{p}peak_err_px": float(np.nanmedian(err)), f"{p}windows": len(win.ids)}
     for name, r in (("max_pnp", ev.max_pnp(heatmaps, win, model.corners)),
                     (RANSAC_NAME, ev.deephmap_ransac(heatmaps, win, model.corners))):
         s = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)

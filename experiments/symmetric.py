@@ -1,0 +1,117 @@
+"""Symmetric objects: stage 1 with corner targets from the raw GT pose vs from its
+canonical symmetric equivalent (geometry/symmetry.py), scored on val windows.
+
+    python experiments/symmetric.py --out runs/symmetric            # both objects, ~25 min
+    python experiments/symmetric.py --out runs/symmetric --objects 6  # one (two at a time)
+
+1. generates the `lmo` preset's 8 procedural objects (synthetic, LM-O-like occluded
+   scenes; the can, object 6, has a continuous symmetry about its axis, the eggbox, object
+   8, a discrete one of 180 degrees) with FRAMES frames per split into OUT/lmo-sym (reused
+   when there; made by the first process when two run);
+2. for each object, trains stage 1 with the demo's recipe (experiments/heatmap.py:demo)
+   twice, the same seeds and crops but for the targets: `raw`
+   (heatmap.canonical_symmetry=False: the annotated pose's corners, ambiguous across the
+   symmetric poses) and `canonical` (the default);
+3. prints and writes OUT/results.md: each run's last evaluation on the **val** split's
+   oracle windows, the metrics symmetric-aware (ADD-S, and the 2-D error against the
+   nearest symmetric equivalent of the GT, metrics.proj2d_sym), so they score the pose
+   whichever equivalent either run learned; the median peak error is against the
+   canonical targets (what the `canonical` runs learn; for `raw` runs it says how far the
+   averaged peaks land from one consistent labelling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+FRAMES = {"train": 10, "val": 120, "test": 1}
+"""10 train frames per object scene (the cut half of the crop pool, as the demo), 120 val
+frames of the one LM-O-like scene (each object ~100 windows, so one window is ~1 point);
+the test split is not scored here (1 frame: the preset needs one)."""
+OBJECTS = (6, 8)  # can (continuous symmetry), eggbox (discrete)
+MODES = {"raw": False, "canonical": True}
+METRICS = (("peak_err_px", "median peak error", "{:.1f} px"),
+           ("ransac_proj2d_5px", "RANSAC 2-D(-S) 5 px", "{:.1%}"),
+           ("ransac_add_0.1d", "RANSAC ADD-S 0.1 d", "{:.1%}"),
+           ("max_pnp_proj2d_5px", "max + PnP 2-D(-S) 5 px", "{:.1%}"))
+
+
+def dataset(out: Path, log=print) -> Path:
+    from hmapjax.data.presets import with_frames
+    from hmapjax.data.scenes import synthesize
+
+    data = out / "lmo-sym"
+    if not (data / "val").is_dir() or not (data / "hmapjax_synth_files.json").exists():
+        log(f"synthetic lmo, 8 objects ({FRAMES}) -> {data}")
+        synthesize(data, with_frames("lmo", **FRAMES), seed=0)
+    return data
+
+
+def train_one(data: Path, workdir: Path, obj_id: int, canonical: bool, steps=None, log=print):
+    from hmapjax.train import load_config, train
+
+    over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
+            f"--config.heatmap.obj_id={obj_id}", "--config.heatmap.eval_splits=('val',)",
+            "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)",
+            f"--config.heatmap.canonical_symmetry={canonical}", "--config.progress=False"]
+    if steps:
+        over += [f"--config.steps={steps}", f"--config.eval_every={steps}",
+                 f"--config.ckpt_every={max(1, steps // 2)}"]
+    config = load_config(f"{REPO / 'experiments' / 'heatmap.py'}:demo", over)
+    if (workdir / "checkpoints" / str(config.steps)).is_dir():
+        log(f"{workdir}: done, reused")
+        return
+    t0 = time.perf_counter()
+    train(config, workdir)
+    log(f"{workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
+
+
+def last_eval(workdir: Path) -> dict:
+    rows = [json.loads(x) for x in (workdir / "log.jsonl").read_text().splitlines()]
+    evals = [r["eval"] for r in rows if "eval" in r]
+    return {k.removeprefix("val/"): v for k, v in evals[-1].items()} if evals else {}
+
+
+def table(out: Path, objects) -> str:
+    lines = ["| object | targets | windows | " + " | ".join(m[1] for m in METRICS) + " |",
+             "|---|---|---|" + "---|" * len(METRICS)]
+    names = {6: "can (continuous)", 8: "eggbox (discrete)"}
+    for obj in objects:
+        for mode in MODES:
+            wd = out / f"obj_{obj:06d}" / mode
+            if not (wd / "log.jsonl").exists():
+                continue
+            ev = last_eval(wd)
+            cells = [fmt.format(ev[k]) if k in ev else "-" for k, _, fmt in METRICS]
+            lines.append(f"| {obj} {names.get(obj, '')} | {mode} | "
+                         f"{int(ev.get('windows', 0)) or '-'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/symmetric")
+    ap.add_argument("--objects", type=int, nargs="+", default=list(OBJECTS))
+    ap.add_argument("--steps", type=int, default=None, help="stage-1 steps (default: demo's)")
+    ap.add_argument("--table-only", action="store_true", help="print the table of the runs")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    if not a.table_only:
+        data = dataset(out)
+        for obj in a.objects:
+            for mode, canonical in MODES.items():
+                train_one(data, out / f"obj_{obj:06d}" / mode, obj, canonical, a.steps)
+    text = ("# Symmetric objects: raw vs canonical stage-1 targets (synthetic lmo, **val** "
+            "split)\n\n" + table(out, OBJECTS) + "\n")
+    (out / "results.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
