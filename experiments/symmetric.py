@@ -93,6 +93,36 @@ def table(out: Path, objects) -> str:
     return "\n".join(lines)
 
 
+def paired(out: Path, data: Path, obj_id: int) -> str:
+    """raw vs canonical per val window: DeepHMap's RANSAC at 2-D(-S) 5 px and ADD-S 0.1 d,
+    the canonical - raw difference with its 95% paired-bootstrap interval (the same
+    windows, the same evaluation as the runs' logs)."""
+    from hmapjax import metrics
+    from hmapjax.data import bop
+    from hmapjax.pipeline import evaluate as ev
+    from hmapjax.pipeline.estimator import Estimator
+    from hmapjax.pipeline.stage1 import merged_heatmaps
+
+    model = bop.load_models(data / "models", [obj_id])[obj_id]
+    right = {}
+    for mode in MODES:
+        est = Estimator.from_workdirs(out / f"obj_{obj_id:06d}" / mode)
+        s1 = est.stage1[obj_id]
+        win = ev.oracle_windows(data, obj_id, "val", size=s1.size)
+        hm = merged_heatmaps(s1.net.graphdef, s1.net.state, win.images, s1.n_patches,
+                             s1.net.config.patch_size, s1.mode)
+        r = ev.deephmap_ransac(hm, win, model.corners)
+        sc = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)
+        right[mode] = {"2-D(-S) 5 px": sc["proj2d_px"] < 5.0,
+                       "ADD-S 0.1 d": sc["add_mm"] < 0.1 * model.diameter}
+    parts = []
+    for k in right["raw"]:
+        b = metrics.paired_bootstrap(right["raw"][k], right["canonical"][k])
+        parts.append(f"{k} {100 * b['diff']:+.1f} points ({b['diff_windows']:+d} of {b['n']} "
+                     f"windows), 95% CI [{100 * b['lo']:+.1f}, {100 * b['hi']:+.1f}]")
+    return f"- object {obj_id}, canonical - raw (RANSAC): " + "; ".join(parts)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/symmetric")
@@ -106,8 +136,11 @@ def main(argv=None):
         for obj in a.objects:
             for mode, canonical in MODES.items():
                 train_one(data, out / f"obj_{obj:06d}" / mode, obj, canonical, a.steps)
+    done = [o for o in OBJECTS if all((out / f"obj_{o:06d}" / m / "log.jsonl").exists()
+                                      for m in MODES)]
+    diffs = [paired(out, out / "lmo-sym", o) for o in done] if not a.table_only else []
     text = ("# Symmetric objects: raw vs canonical stage-1 targets (synthetic lmo, **val** "
-            "split)\n\n" + table(out, OBJECTS) + "\n")
+            "split)\n\n" + table(out, OBJECTS) + "\n\n" + "\n".join(diffs) + "\n")
     (out / "results.md").write_text(text)
     print(text)
     return 0

@@ -373,3 +373,22 @@ def test_pg_experiment_args():
         load_config(f"{EXPERIMENTS}/pg.py:PG-2-huge")
     names = [s["grouping.name"] for s in pg.sweep()]
     assert names == list(g.PAPER_CONFIGS)
+
+
+def test_a_briefly_trained_pg_selects_fewer_false_projections_than_max(tmp_path):
+    """Issue 16's pinned value: a PG-1-128 on 32 px simulated maps, 200 Adam steps (~15 s),
+    on 512 held-out simulated windows (the task's fixed evaluation key, never a training
+    key): max picks a distractor or a blanked channel's noise in ~19 of 100 channels (the
+    simulator's rate), the PG less than 60% of that (measured 7.2 vs 19.4)."""
+    from hmapjax.train import load_config, train
+
+    c = load_config(f"{EXPERIMENTS}/pg.py:test", [
+        "--config.steps=200", "--config.eval_every=200", "--config.ckpt_every=200",
+        "--config.grouping.eval_size=512", "--config.batch_size=32",
+        "--config.grouping.name=PG-1-128"])
+    train(c, tmp_path)
+    ev = [json.loads(x)["eval"] for x in (tmp_path / "log.jsonl").read_text().splitlines()
+          if '"eval"' in x][-1]
+    assert ev["simulated"] == 1.0 and ev["channels"] > 3000  # 512 windows x 8, less occluded
+    assert 15.0 < ev["fps_max"] < 25.0
+    assert ev["fps_pg"] < 0.6 * ev["fps_max"]

@@ -66,6 +66,7 @@ class Stage1:
     workdir: str = ""
     step: int = 0
     sigma_at_128: float | None = None  # its targets' std at 128 px (scales; None: unknown)
+    model: str = ""  # its hourglass config's name (config heatmap.model)
 
     @property
     def size(self) -> int:
@@ -105,7 +106,8 @@ class Estimator:
             model, step, cfg = _restore(wd, "heatmap")
             hc = cfg["heatmap"]
             s1[int(obj_id)] = Stage1(be.Net.of(model, model.config), int(hc["eval_patches"]),
-                                     hc["eval_mode"], str(wd), step, _sigma_at_128(hc, model))
+                                     hc["eval_mode"], str(wd), step, _sigma_at_128(hc, model),
+                                     str(hc.get("model", "")))
             sources[f"stage1/obj_{int(obj_id):06d}"] = f"{wd} @ step {step}"
             if int(obj_id) not in info:
                 root = Path(hc["dataset"])

@@ -59,10 +59,7 @@ def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = 12
     the rgb file and both sizes for an image whose size is not camera.json's (without a
     camera.json: not that of the first image cut in its scene)."""
     root = Path(dataset_dir)
-    info = bop.load_models_info(root / "models" / "models_info.json")
-    if obj_id not in info:
-        raise bop.BOPFormatError(f"{root / 'models' / 'models_info.json'}: no object {obj_id}")
-    info = info[obj_id]
+    info = bop.load_models(root / "models", [obj_id])[obj_id]
     corners = info.corners
     cam = bop.load_camera(root) if (root / "camera.json").exists() else None
     seen = {}  # scene dir -> (width, height, file name) of its first image cut, if no camera.json

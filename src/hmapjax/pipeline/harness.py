@@ -25,7 +25,8 @@ from tqdm import tqdm
 from hmapjax import metrics
 from hmapjax.data import bop
 from hmapjax.pipeline import backend as be
-from hmapjax.pipeline.estimator import Estimator, check_image_camera
+from hmapjax.models import grouping
+from hmapjax.pipeline.estimator import Estimator, Stage1, check_image_camera
 from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
 
 AUC_MAX_M = 0.1
@@ -63,7 +64,7 @@ class Evaluation:
     sources: dict
     ycbv_style: bool
     device: str
-    timings_ms: dict = field(default_factory=dict)  # stage_timings of the first window
+    timings_ms: list = field(default_factory=list)  # stage_timings' rows, the first window
     scales: dict = field(default_factory=dict)  # obj_id -> Estimator.scales line
 
 
@@ -191,7 +192,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
             stage_ms = stage_timings(est, obj_id, win.images[0], win.A[0], win.K[0])
     return Evaluation(root.name, str(root), split, str(run_dir), methods, results, models,
                       skipped, est.sources, "ycbv" in root.name.lower(), _device(),
-                      stage_ms if timings else {}, scales)
+                      stage_ms if timings else [], scales)
 
 
 def run_method(est: Estimator, method: str, obj_id: int, key, heatmaps, A, K, corners,
@@ -216,31 +217,89 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5) -> dict:
-    """Milliseconds per stage for one window (table 4): stage-1 heatmaps of 64 patches,
-    the PG forward pass, hypotheses + CorrNet + pose, and the full pipeline (heatmaps +
-    DeepHMap++'s back-end); the rows whose stage the run lacks are left out. Each is the
-    median of `repeats` runs after a warm-up (compilation not counted)."""
-    window = jnp.asarray(window)[None]
-    A = jnp.asarray(A, jnp.float32)[None]
-    K = np.asarray(K, np.float64)[None]
+PAPER_PG = "PG-2-2048+D"
+"""The PG the paper-size timing rows use: the paper's winner (figs. 4-5)."""
+
+
+def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5,
+                  paper_size: bool = True) -> list[dict]:
+    """Milliseconds per stage for one window (table 4), one row per stage {stage, nets,
+    ms}: stage-1 heatmaps of 64 patches, the PG forward pass, hypotheses + CorrNet + pose,
+    and the full pipeline (heatmaps + DeepHMap++'s back-end), first with the run's nets
+    (rows whose stage the run lacks are left out), then (paper_size) with the paper-size
+    nets at random weights (the `paper` hourglass on the window resized to 128 px, PAPER_PG,
+    the `paper` CorrNet: C = 128, B = 12), timed the same way in the same run so the two
+    compare. `nets` names the configs. Each is the median of `repeats` runs (the paper-size
+    rows: of at most 3, ~1 s each for the hourglass on 2 CPU cores) after a warm-up
+    (compilation not counted)."""
+    rows = _time_stages(est, obj_id, jnp.asarray(window)[None],
+                        jnp.asarray(A, jnp.float32)[None], np.asarray(K, np.float64)[None],
+                        repeats, _net_names(est, obj_id))
+    if paper_size:
+        paper, names = _paper_size(est, obj_id)
+        w = jax.image.resize(jnp.asarray(window), (128, 128, 3), "linear")[None]
+        f = 128 / est.stage1[obj_id].size
+        A128 = np.diag([f, f, 1.0]) @ np.asarray(A, np.float64)
+        A128[:2, 2] += (f - 1) / 2
+        rows += _time_stages(paper, obj_id, w, jnp.asarray(A128, jnp.float32)[None],
+                             np.asarray(K, np.float64)[None], min(repeats, 3), names)
+    return rows
+
+
+def _net_names(est: Estimator, obj_id: int) -> dict:
+    s1 = est.stage1[obj_id]
+    out = {"stage1": f"hourglass `{s1.model or '?'}` ({s1.size} px window, trained)"}
+    if est.pg is not None:
+        out["pg"] = f"{grouping.pg_name(est.pg.config)}, grid {est.pg.config.grid_size} (trained)"
+    if obj_id in est.corrnet:
+        c = est.corrnet[obj_id].config
+        out["corrnet"] = f"CorrNet C = {c.channels}, B = {c.blocks} (trained)"
+    return out
+
+
+def _paper_size(est: Estimator, obj_id: int):
+    """An Estimator of obj_id with the paper-size nets at random weights, and their names."""
+    from flax import nnx
+
+    from hmapjax.models import corrnet, hourglass
+
+    hg = hourglass.Hourglass(hourglass.hourglass_config("paper"), rngs=nnx.Rngs(0))
+    pg = grouping.Grouping(grouping.parse_pg_name(PAPER_PG), rngs=nnx.Rngs(1))
+    cn = corrnet.CorrNet(corrnet.corrnet_config("paper"), rngs=nnx.Rngs(2))
+    s1 = est.stage1[obj_id]
+    paper = Estimator({obj_id: Stage1(be.Net.of(hg, hg.config), 64, s1.mode, model="paper")},
+                      est.models_info, be.Net.of(pg, pg.config),
+                      {obj_id: be.Net.of(cn, cn.config)}, {}, est.config)
+    c = cn.config
+    return paper, {"stage1": "hourglass `paper` (128 px window, random weights)",
+                   "pg": f"{PAPER_PG}, grid {pg.config.grid_size} (random weights)",
+                   "corrnet": f"CorrNet `paper` C = {c.channels}, B = {c.blocks} "
+                              "(random weights)"}
+
+
+def _time_stages(est: Estimator, obj_id: int, window, A, K, repeats, names) -> list[dict]:
     corners = est.models_info[obj_id].corners
     key = jax.random.PRNGKey(0)
     hm, A128 = est.heatmaps(obj_id, window, A, n_patches=64)
-    out = {"heatmaps (64 patches)": _median_ms(
-        lambda: est.heatmaps(obj_id, window, A, n_patches=64)[0], repeats)}
+    rows = [{"stage": "heatmaps (64 patches)", "nets": names["stage1"], "ms": _median_ms(
+        lambda: est.heatmaps(obj_id, window, A, n_patches=64)[0], repeats)}]
     nets = est.nets(obj_id)
     if est.pg is not None:
         from flax import nnx
 
         fwd = jax.jit(lambda s, h: nnx.merge(est.pg.graphdef, s)(h, train=False))
-        out["grouping (PG)"] = _median_ms(lambda: fwd(est.pg.state, hm), repeats)
+        rows.append({"stage": "grouping (PG)", "nets": names["pg"],
+                     "ms": _median_ms(lambda: fwd(est.pg.state, hm), repeats)})
     if obj_id in est.corrnet:
-        out["CorrNet + pose"] = _median_ms(lambda: be.run_backend(
-            key, hm, A128, K, corners, "max-corrnet", config=est.config, **nets)["R"],
-            repeats)
+        rows.append({"stage": "CorrNet + pose", "nets": names["corrnet"],
+                     "ms": _median_ms(lambda: be.run_backend(
+                         key, hm, A128, K, corners, "max-corrnet", config=est.config,
+                         **nets)["R"], repeats)})
     full = "deephmappp" if "deephmappp" in est.available_methods else "deephmap"
-    out[f"full pipeline ({full})"] = _median_ms(lambda: be.run_backend(
-        key, *est.heatmaps(obj_id, window, A), K, corners, full, config=est.config,
-        **nets)["R"], repeats)
-    return out
+    rows.append({"stage": f"full pipeline ({full})",
+                 "nets": " + ".join(names[k] for k in ("stage1", "pg", "corrnet")
+                                    if k in names and (k == "stage1" or full == "deephmappp")),
+                 "ms": _median_ms(lambda: be.run_backend(
+                     key, *est.heatmaps(obj_id, window, A), K, corners, full,
+                     config=est.config, **nets)["R"], repeats)})
+    return rows

@@ -208,17 +208,23 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
     summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
                "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
                "rows": rows, "definitions": definitions(ev.methods),
-               "verdict": verdict(rows, ev), "timings_ms": timings or {}}
+               "verdict": verdict(rows, ev), "timings_ms": timings or []}
     write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def runtime_table(timings: dict, device: str) -> str:
+def runtime_table(timings: list, device: str) -> str:
+    """harness.stage_timings' rows as a table: each stage with the nets that ran it (the
+    run's, then the paper-size ones at random weights), beside the paper's table 4 (its
+    paper-size nets on a GTX 1080 Ti)."""
     lines = [f"Per-stage time for one window on {device} (median of repeated runs, "
-             "after compilation), beside the paper's table 4 (GTX 1080 Ti).", "",
-             "| stage | ms (here) | ms (paper) |", "|---|---|---|"]
-    for k, v in timings.items():
-        lines.append(f"| {k} | {v:.1f} | {PAPER_MS.get(k, '')} |")
+             "after compilation), with the run's nets and with the paper-size nets (random "
+             "weights) in the same run, beside the paper's table 4 (paper-size nets, GTX "
+             "1080 Ti).", "",
+             "| stage | nets | ms (here) | ms (paper) |", "|---|---|---|---|"]
+    for r in timings:
+        lines.append(f"| {r['stage']} | {r['nets']} | {r['ms']:.1f} | "
+                     f"{PAPER_MS.get(r['stage'], '')} |")
     return "\n".join(lines) + "\n"
 
 
