@@ -224,3 +224,24 @@ def test_corrnet_scoring_in_the_image_frame_with_true_labels_gives_the_pose(wind
 
     assert err(labels).max() < 1.0
     assert err(valid).min() > 3.0
+
+
+def test_an_unsnapped_pg_channel_falls_back_to_the_global_max(windows, nets):
+    """BackendConfig.pg_unsnapped: an untrained PG points at cells away from the target
+    peaks; "mask" drops those channels (no cluster), "max" (the default) takes the
+    channel's global max there, so the PG's pool has at least max's clusters."""
+    from dataclasses import replace
+
+    k, hm = jax.random.PRNGKey(0), windows["hm"]
+    args = (hm, windows["A"], windows["K"], windows["corners"], "pg-ransac")
+    assert be.BackendConfig().pg_unsnapped == "max"
+    # snap within 0.3 cells (5 px): the random PG's cells mostly miss
+    sel = {u: be.run_backend(k, *args, **nets, config=replace(
+        be.BackendConfig(), pg_unsnapped=u, pg_snap_cells=0.3))["selection"]
+        for u in ("mask", "max")}
+    mx = be.run_backend(k, *args[:4], "deephmap")["selection"]
+    unsnapped = ~sel["mask"]["valid"]
+    assert unsnapped.sum() >= 4  # the random PG misses some peaks: the case exists
+    assert sel["max"]["valid"].all() and mx["valid"].all()  # every target peak is > 0.1
+    np.testing.assert_allclose(sel["max"]["uv"][unsnapped], mx["uv"][unsnapped])
+    np.testing.assert_allclose(sel["max"]["uv"][~unsnapped], sel["mask"]["uv"][~unsnapped])

@@ -1160,3 +1160,38 @@ def test_a_reflected_dlt_is_put_in_front_of_the_camera_and_flagged_if_not():
     R1, t1, info = pnp(uv, jnp.asarray(corners, jnp.float32), w, Kj)
     assert bool(info["valid"]) and float(t1[2]) > 0
     np.testing.assert_allclose(np.asarray(t1), t, atol=0.5)
+
+
+def test_a_failed_fit_on_six_box_corners_is_invalid():
+    """6 of a box's 8 corners (60 noisy points each): some DLT starts are too far for LM,
+    which ends hundreds of px off with a valid-looking info. The RMS-vs-spread rule
+    (pnp.MAX_RMSE_SPREAD) flags every solve more than 50 px off; with all 8 corners it
+    flags none. Reference: the GT projection of the 8 corners."""
+    from hmapjax.geometry import box_corners
+    from hmapjax.geometry.pnp import MAX_RMSE_SPREAD
+
+    assert MAX_RMSE_SPREAD == 1.0
+    B, N = 600, 60
+    K = jnp.asarray(LINEMOD_K, jnp.float32)
+    corners = box_corners(jnp.array([-41.0, -41.0, -12.0]), jnp.array([82.0, 82.0, 24.0]))
+    R = jnp.asarray(Rotation.random(B, random_state=0).as_matrix(), jnp.float32)
+    t = jnp.broadcast_to(jnp.array([0.0, 0.0, 900.0]), (B, 3))
+    uv = project(corners, R, t, K)
+    pts = (jnp.repeat(uv[:, :, None], N, 2)
+           + 3.0 * jax.random.normal(jax.random.PRNGKey(1), (B, 8, N, 2))).reshape(B, -1, 2)
+    xyz = jnp.broadcast_to(corners[None, :, None], (B, 8, N, 3)).reshape(B, -1, 3)
+    rng = np.random.default_rng(6)
+    for k in (6, 8):
+        keep = np.zeros((B, 8), np.float32)
+        for b in range(B):
+            keep[b, rng.choice(8, k, replace=False)] = 1.0
+        w = jnp.repeat(jnp.asarray(keep)[:, :, None], N, 2).reshape(B, -1)
+        Re, te, info = solve_pnp_with_info(pts, xyz, w, K)
+        err = np.linalg.norm(np.asarray(project(corners, Re, te, K) - uv), axis=-1).mean(-1)
+        valid = np.asarray(info["valid"])
+        assert not np.any(valid & (err > 50.0)), k
+        if k == 6:
+            assert np.mean(err > 50.0) > 0.03  # the failures exist (measured ~10%)
+            assert np.mean(valid) > 0.8  # and the rule keeps the rest (measured 87%)
+        else:
+            assert valid.all() and np.median(err) < 1.0

@@ -111,6 +111,16 @@ def refine_pose(R, t, uv, xyz, w, K, steps=REFINE_STEPS, damping=1e-3):
     return R, t, cost
 
 
+MAX_RMSE_SPREAD = 1.0
+"""A solve is valid only if its weighted RMS reprojection error is at most this times the
+weighted RMS distance of the 2-D points from their centroid: a pose that puts every point
+at the centroid would fit as well, so a larger error means the fit failed (the DLT's start
+was too far for Levenberg-Marquardt). It happens on few distinct 3-D points: measured with
+6 of a box's 8 corners (60 points each, 3 px noise, 2000 random views), ~10% of the solves
+end hundreds of px off (median RMS 400 px against 4.4 px for the others; the others' 99th
+percentile 43 px against a spread of ~40 px); with 7 or 8 corners, 0.1% and 0%."""
+
+
 def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="inverse"):
     """Weighted PnP with known intrinsics.
 
@@ -118,9 +128,10 @@ def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="invers
     t (...,3), info: the DLT's info (see weighted_dlt_with_info) plus `rmse`, the weighted
     RMS reprojection error in pixels after refinement. Outputs are finite for finite input;
     `info["valid"]` is False for degenerate input (all weights zero, fewer than 6 effective
-    points, coplanar points) and for a pose that leaves the points' weighted centroid
-    behind the camera, where R, t are not to be trusted. The DLT's sign is fixed by that
-    centroid (pose_from_projection's cheirality rule), not by det(A).
+    points, coplanar points), for a pose that leaves the points' weighted centroid
+    behind the camera, and for a fit whose RMS error exceeds MAX_RMSE_SPREAD times the 2-D
+    points' spread (`spread` in info), where R, t are not to be trusted. The DLT's sign is
+    fixed by that centroid (pose_from_projection's cheirality rule), not by det(A).
     """
     dtype = jnp.result_type(uv, xyz, w, K)
     uv, xyz, w, K = (jnp.asarray(a, dtype) for a in (uv, xyz, w, K))
@@ -138,7 +149,11 @@ def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="invers
     sw = jnp.maximum(jnp.sum(w, axis=-1), jnp.finfo(dtype).tiny)
     rmse = jnp.sqrt(jnp.where(jnp.isfinite(cost), cost, 0.0) / sw)
     in_front = jnp.sum(R[..., 2, :] * centroid, axis=-1) + t[..., 2] > 0  # cheirality
-    info = {**info, "rmse": rmse, "valid": info["valid"] & jnp.isfinite(cost) & in_front}
+    c2 = jnp.sum(wn[..., None] * uv, axis=-2, keepdims=True)
+    spread = jnp.sqrt(jnp.sum(wn * jnp.sum((uv - c2) ** 2, axis=-1), axis=-1))
+    fitted = rmse <= MAX_RMSE_SPREAD * spread
+    info = {**info, "rmse": rmse, "spread": spread,
+            "valid": info["valid"] & jnp.isfinite(cost) & in_front & fitted}
     return R, t, info
 
 

@@ -80,6 +80,13 @@ class BackendConfig:
       the back-end takes no gradients, and on a CPU the default "inverse" (an unrolled
       Cholesky, fast to run and to differentiate) compiles ~15x slower (42 s vs 2.8 s
       measured on the 2-core machine), for each method's program.
+    pg_snap_cells: the PG's cell snaps to a local max of the merged map within this many
+      cells (models.grouping.select_peaks' snap_radius = pg_snap_cells * S / grid).
+    pg_unsnapped: a PG channel whose cell has no local max within the snap radius: "max"
+      (default: the channel's global max, max grouping's choice, valid when above
+      peak_threshold, so a PG pool never has fewer clusters than max's) or "mask" (no
+      cluster, the channel counts as occluded: the rule before session 8, whose masked
+      channels left RANSAC too few clusters; experiments/pg_precision.py measures both).
     """
 
     radius: float = hypotheses.RADIUS_PX
@@ -88,6 +95,8 @@ class BackendConfig:
     peak_threshold: float = 0.1
     top_fraction: float | None = None
     solver: str = "eigh"
+    pg_snap_cells: float = 1.5
+    pg_unsnapped: str = "max"
 
 
 @struct.dataclass
@@ -158,13 +167,21 @@ def plausible_pose(R, t, A, K, corners, size: int):
     return front & inside & sized
 
 
-def _select(grouping, pg, heatmaps, peak_threshold):
+def _select(grouping, pg, heatmaps, config):
     if grouping == "max":
-        return grouping_lib.max_select(heatmaps, threshold=peak_threshold)
+        return grouping_lib.max_select(heatmaps, threshold=config.peak_threshold)
     model = nnx.merge(pg.graphdef, pg.state)
     probs = grouping_lib.grouping_probs(model(heatmaps, train=False), pg.config.softmax)
-    return {**grouping_lib.select_peaks(probs, heatmaps, threshold=peak_threshold,
-                                        theta=model.stn_theta()), "probs": probs}
+    S, w = heatmaps.shape[-2], probs.shape[-2]
+    sel = grouping_lib.select_peaks(probs, heatmaps, threshold=config.peak_threshold,
+                                    theta=model.stn_theta(),
+                                    snap_radius=config.pg_snap_cells * S / w)
+    if config.pg_unsnapped == "max":
+        m = grouping_lib.max_select(heatmaps, threshold=config.peak_threshold)
+        v = sel["valid"]
+        sel = {"uv": jnp.where(v[..., None], sel["uv"], m["uv"]), "valid": v | m["valid"],
+               "score": jnp.where(v, sel["score"], m["score"])}
+    return {**sel, "probs": probs}
 
 
 def _score_jnp(scoring, net, c, corr, K, box):
@@ -187,7 +204,7 @@ def _score_jnp(scoring, net, c, corr, K, box):
 @partial(jax.jit, static_argnames=("grouping", "scoring", "config"))
 def _backend(key, heatmaps, A, K, corners, grouping, scoring, config, pg, net):
     W = heatmaps.shape[0]
-    sel = _select(grouping, pg, heatmaps, config.peak_threshold)
+    sel = _select(grouping, pg, heatmaps, config)
     pool = jax.vmap(lambda k, h, p, v: hypotheses.hypothesis_pool(
         k, h, p, config.radius, config.n_per_channel, config.threshold, peak_valid=v))(
             jax.random.split(key, W), heatmaps, sel["uv"], sel["valid"])

@@ -24,8 +24,8 @@ from tqdm import tqdm
 
 from hmapjax import metrics
 from hmapjax.data import bop
-from hmapjax.pipeline import backend as be
 from hmapjax.models import grouping
+from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.estimator import Estimator, Stage1, check_image_camera
 from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
 

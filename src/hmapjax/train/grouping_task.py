@@ -29,8 +29,8 @@ from hmapjax.data.correspondences import WINDOW_SCALE
 from hmapjax.data.heatmap_cache import dequantise, read_cache
 from hmapjax.data.heatmap_sim import SimConfig, random_corner_uv, simulate_heatmaps
 from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, global_max
-from hmapjax.scales import FPS_RADIUS_PX
 from hmapjax.models import grouping
+from hmapjax.scales import FPS_RADIUS_PX
 from hmapjax.train.config import ConfigError
 
 SOURCES = ("sim", "cache")

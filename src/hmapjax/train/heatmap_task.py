@@ -55,11 +55,13 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
     (geometry/symmetry.py; False: the raw GT pose's, ambiguous; CropConfig);
     patches_per_window: patches of one window in a batch (batch_size patches per step);
     sigma_at_128, min_object_fraction: targets, their std in px of a 128 px window
-    (scales.at_size converts it to the net's window; the paper's: scales.SIGMA_PX); augment: models.augment config name;
+    (scales.at_size converts it to the net's window; the paper's: scales.SIGMA_PX);
+    augment: models.augment config name;
     crop_side / crop_steps: the crop-size curriculum (0: off): each patch is a square of
     side U[m - crop_spread (m - P), m] resampled to P x P, m falling linearly from
-    crop_side to P over crop_steps steps, then plain cuts; sigma_start_at_128 / sigma_steps:
-    target sigma falling linearly from sigma_start_at_128 to sigma_at_128 (0: off); heatmap_weight: of
+    crop_side to P over crop_steps steps, then plain cuts; sigma_start_at_128 /
+    sigma_steps: target sigma falling linearly from sigma_start_at_128 to sigma_at_128
+    (0: off); heatmap_weight: of
     the heatmap loss; corner_weight: of the corner head's smooth-L1 loss (needs
     arch.corner_head); teacher_weight / feature_weight: with a window teacher
     (arch.teacher_widths), the weight of its own heatmap loss on the whole windows and of
