@@ -379,7 +379,9 @@ def test_a_briefly_trained_pg_selects_fewer_false_projections_than_max(tmp_path)
     """Issue 16's pinned value: a PG-1-128 on 32 px simulated maps, 200 Adam steps (~15 s),
     on 512 held-out simulated windows (the task's fixed evaluation key, never a training
     key): max picks a distractor or a blanked channel's noise in ~19 of 100 channels (the
-    simulator's rate), the PG less than 60% of that (measured 7.2 vs 19.4)."""
+    simulator's rate), the PG's snapped selections less than 60% of that (measured 7.2 vs
+    19.4) and the back-end's (an unsnapped channel at its global max) less than 70% (11.3:
+    blanked channels then get max's noise back)."""
     from hmapjax.train import load_config, train
 
     c = load_config(f"{EXPERIMENTS}/pg.py:test", [
@@ -391,4 +393,5 @@ def test_a_briefly_trained_pg_selects_fewer_false_projections_than_max(tmp_path)
           if '"eval"' in x][-1]
     assert ev["simulated"] == 1.0 and ev["channels"] > 3000  # 512 windows x 8, less occluded
     assert 15.0 < ev["fps_max"] < 25.0
-    assert ev["fps_pg"] < 0.6 * ev["fps_max"]
+    assert ev["fps_pg_snapped"] < 0.6 * ev["fps_max"]
+    assert ev["fps_pg_snapped"] <= ev["fps_pg"] < 0.7 * ev["fps_max"]

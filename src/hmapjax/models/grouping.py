@@ -445,6 +445,17 @@ def select_peaks(probs, heatmaps, k=8, threshold=0.1, theta=None, snap_radius=No
     return dict(uv=uv, valid=valid, score=score)
 
 
+def max_fallback(sel, heatmaps, threshold=0.1):
+    """select_peaks' dict with each unsnapped channel (valid False) given the channel's
+    global max (max_select), valid when above threshold: a PG selection never has fewer
+    valid channels than max's (the back-end's rule, pipeline.backend.BackendConfig
+    .pg_unsnapped = "max"). jit / vmap safe."""
+    m = max_select(heatmaps, threshold=threshold)
+    v = sel["valid"]
+    return {"uv": jnp.where(v[..., None], sel["uv"], m["uv"]), "valid": v | m["valid"],
+            "score": jnp.where(v, sel["score"], m["score"])}
+
+
 @jax.jit
 def max_select(heatmaps, threshold=0.1):
     """The DeepHMap baseline (eq. 1): each channel's global maximum, as select_peaks'

@@ -177,10 +177,7 @@ def _select(grouping, pg, heatmaps, config):
                                     theta=model.stn_theta(),
                                     snap_radius=config.pg_snap_cells * S / w)
     if config.pg_unsnapped == "max":
-        m = grouping_lib.max_select(heatmaps, threshold=config.peak_threshold)
-        v = sel["valid"]
-        sel = {"uv": jnp.where(v[..., None], sel["uv"], m["uv"]), "valid": v | m["valid"],
-               "score": jnp.where(v, sel["score"], m["score"])}
+        sel = grouping_lib.max_fallback(sel, heatmaps, config.peak_threshold)
     return {**sel, "probs": probs}
 
 

@@ -181,6 +181,7 @@ class GroupingTask:
                       radius=float(self.gc.fps_radius), mask=d["inside"])
         inside = d["inside"]
         return {"fps_max": float(fps(d["max"])), "fps_pg": float(fps(d["pg"])),
+                "fps_pg_snapped": float(fps(d["pg_snapped"])),
                 "fps_pg_cell": float(fps(d["pg_cell"])),
                 "pg_valid": float((d["pg_valid"] & inside).sum() / max(inside.sum(), 1)),
                 "channels": float(inside.sum()),
@@ -201,15 +202,18 @@ def _pad(a, n):
 
 
 def _selections(graphdef, state, heatmaps, net, k, threshold):
-    """The held-out selections of one chunk: max (eq. 1), the PG's snapped peaks, the PG's
-    raw argmax cell (window px) and the PG's valid flags."""
+    """The held-out selections of one chunk: max (eq. 1), the PG's as the back-end makes
+    them (snapped peaks, an unsnapped channel at its global max: models.grouping
+    .max_fallback, BackendConfig's default), the PG's snapped peaks alone (an unsnapped
+    channel at its cell's centre), its raw argmax cell (window px) and its snapped flags."""
     model = nnx.merge(graphdef, state)
     logits = model(heatmaps, train=False)
     probs = grouping.grouping_probs(logits, net.softmax)
     theta = model.stn_theta()
     sel = grouping.select_peaks(probs, heatmaps, k=k, threshold=threshold, theta=theta)
     cell, _ = global_max(probs)
-    return {"max": grouping.max_select(heatmaps, threshold)["uv"], "pg": sel["uv"],
+    return {"max": grouping.max_select(heatmaps, threshold)["uv"],
+            "pg": grouping.max_fallback(sel, heatmaps, threshold)["uv"], "pg_snapped": sel["uv"],
             "pg_cell": grouping.cell_to_window(cell, net.heatmap_size, net.grid_size, theta),
             "pg_valid": sel["valid"]}
 
