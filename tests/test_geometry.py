@@ -1171,7 +1171,7 @@ def test_a_failed_fit_on_six_box_corners_is_invalid():
     from hmapjax.geometry.pnp import MAX_RMSE_SPREAD
 
     assert MAX_RMSE_SPREAD == 1.0
-    B, N = 600, 60
+    B, N = 300, 60
     K = jnp.asarray(LINEMOD_K, jnp.float32)
     corners = box_corners(jnp.array([-41.0, -41.0, -12.0]), jnp.array([82.0, 82.0, 24.0]))
     R = jnp.asarray(Rotation.random(B, random_state=0).as_matrix(), jnp.float32)

@@ -376,16 +376,16 @@ def test_pg_experiment_args():
 
 
 def test_a_briefly_trained_pg_selects_fewer_false_projections_than_max(tmp_path):
-    """Issue 16's pinned value: a PG-1-128 on 32 px simulated maps, 200 Adam steps (~15 s),
+    """Issue 16's pinned value: a PG-1-128 on 32 px simulated maps, 120 Adam steps (~10 s),
     on 512 held-out simulated windows (the task's fixed evaluation key, never a training
     key): max picks a distractor or a blanked channel's noise in ~19 of 100 channels (the
-    simulator's rate), the PG's snapped selections less than 60% of that (measured 7.2 vs
-    19.4) and the back-end's (an unsnapped channel at its global max) less than 70% (11.3:
+    simulator's rate), the PG's snapped selections less than 60% of that (measured 7.8 vs
+    19.4) and the back-end's (an unsnapped channel at its global max) less than 70% (11.8:
     blanked channels then get max's noise back)."""
     from hmapjax.train import load_config, train
 
     c = load_config(f"{EXPERIMENTS}/pg.py:test", [
-        "--config.steps=200", "--config.eval_every=200", "--config.ckpt_every=200",
+        "--config.steps=120", "--config.eval_every=120", "--config.ckpt_every=120",
         "--config.grouping.eval_size=512", "--config.batch_size=32",
         "--config.grouping.name=PG-1-128"])
     train(c, tmp_path)

@@ -132,13 +132,15 @@ def test_offsets_change_the_output(tiny, forward):
     assert len(traces) == 1  # same shapes as test_jit_traces_once: no retrace
     assert float(jnp.max(jnp.abs(out[0] - out[1]))) > 1e-3
     assert float(jnp.max(jnp.abs(out[0] - out[2]))) > 1e-5  # one pixel to the right
-    np.testing.assert_array_equal(out[0], out[3])
+    # the same patch and offset in two rows of a batch: equal to float32 rounding (XLA's CPU
+    # kernels may vectorise rows differently: 4e-9 apart on a 2026-12-17 CI machine)
+    np.testing.assert_allclose(out[0], out[3], rtol=1e-5, atol=1e-7)
 
     # the position-blind ablation gives the same heatmaps wherever the patch is
     blind = HourglassConfig(**{**config.__dict__, "coord_channels": False})
     g, s = init(blind, jax.random.key(0))
     out, _ = apply(g, s, patches[:2], offsets[:2])
-    np.testing.assert_array_equal(out[0], out[1])
+    np.testing.assert_allclose(out[0], out[1], rtol=1e-5, atol=1e-6)  # rows: as above
 
 
 def test_coordinate_channels_span_the_window():
