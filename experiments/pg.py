@@ -30,9 +30,9 @@ What it should show: evaluations print fps_max and fps_pg, false projection sele
 per 100 channels of the max baseline (eq. 1) and of the PG as the back-end selects (an
 unsnapped channel at its global max; fps_pg_snapped: the snapped peaks alone) on the same
 held-out windows (lower is better), `simulated` = 1 when the windows are simulated. On
-simulated sets the numbers are SIMULATED (not LineMOD's fig. 4/5): max fails wherever a distractor beats
-the true peak or the peak is blanked, which the PG can learn to fix from the other
-channels; the paper reports every PG configuration below max, PG-2-2048+D lowest.
+simulated sets the numbers are SIMULATED (not LineMOD's fig. 4/5): max fails wherever a
+distractor beats the true peak or the peak is blanked, which the PG can learn to fix from
+the other channels; the paper reports every PG configuration below max, PG-2-2048+D lowest.
 Measured before session 8, when fps_pg scored the snapped peaks (today's fps_pg_snapped;
 SIMULATED windows, 2-core CPU shared with a training run): PG-2-2048+D runs at
 ~1.3 steps/s (3000 steps ~40 min); after 500 steps fps_max 24.8, fps_pg 12.4 (fps_pg
