@@ -32,9 +32,7 @@ import jax.numpy as jnp
 
 from hmapjax.data.correspondences import LINEMOD_DISTANCE, LINEMOD_K, WINDOW_SCALE, _window_camera
 from hmapjax.data.heatmaps import SIGMA, corner_heatmaps
-from hmapjax.geometry import box_corners, project, quaternion_to_matrix
-
-NUM_CHANNELS = 8
+from hmapjax.geometry import NUM_CORNERS, box_corners, project, quaternion_to_matrix
 
 
 @jax.tree_util.register_dataclass
@@ -73,7 +71,7 @@ class SimConfig:
     noise_std: float = 0.01
 
     def __post_init__(self):
-        if not 0 <= self.corner_distractors <= NUM_CHANNELS - 1:
+        if not 0 <= self.corner_distractors <= NUM_CORNERS - 1:
             raise ValueError(f"corner_distractors must be in [0, 7], got "
                              f"{self.corner_distractors}")
         if self.random_distractors < 0:
@@ -106,7 +104,7 @@ def simulate_heatmaps(key, uv, size: int, config: SimConfig = SimConfig()):
     """
     c = config
     uv = jnp.asarray(uv, jnp.float32)
-    B, C = uv.shape[0], NUM_CHANNELS
+    B, C = uv.shape[0], NUM_CORNERS
     nc, nr = c.corner_distractors, c.random_distractors
     n_d = nc + nr
     gt = corner_heatmaps(uv, size, c.target_sigma)

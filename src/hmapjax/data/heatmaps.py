@@ -28,6 +28,12 @@ peaks of corners closer than 2 sigma (two equal Gaussians become one peak below 
 sigma separation), which happens for box edges seen end-on. Keep it a parameter."""
 
 
+PEAK_THRESHOLD = 0.1
+"""The heatmap value a peak must exceed (find_peaks, the groupings' valid flags) and a pool
+pixel too (pipeline.hypotheses): the one confidence floor every stage uses. Targets peak
+at 1; above 0.1 a sigma-4 Gaussian is within 2.15 sigma = 8.6 px of its centre."""
+
+
 def corner_inside(uv, size=WINDOW_SIZE):
     """(...,C) bool: the corner uv (...,C,2) lies in a size x size window, i.e. its nearest
     pixel exists (-0.5 <= u < size - 0.5, same for v) and uv is finite. The one rule for
@@ -128,7 +134,7 @@ def _subpixel(flat, idx, S0, S1):
 
 
 @partial(jax.jit, static_argnames=("k", "radius", "subpixel"))
-def find_peaks(heatmaps, k=8, threshold=0.1, radius=1, subpixel=False):
+def find_peaks(heatmaps, k=8, threshold=PEAK_THRESHOLD, radius=1, subpixel=False):
     """All local maxima per channel, the top k by score, in a fixed-size array with a mask.
 
     heatmaps (...,S,S,C). A pixel is a peak if its value is >= every value in the

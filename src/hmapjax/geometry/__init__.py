@@ -1,7 +1,7 @@
 """Pure-jnp geometry: camera, box corners, SO(3), weighted DLT and PnP. Any leading batch
 shape; jit- and vmap-safe; dtype follows the inputs."""
 
-from hmapjax.geometry.box import BOX_EDGES, CORNER_BITS, box_corners
+from hmapjax.geometry.box import BOX_EDGES, CORNER_BITS, NUM_CORNERS, box_corners
 from hmapjax.geometry.camera import crop_intrinsics, intrinsics, project, project_camera, transform
 from hmapjax.geometry.dlt import (
     normal_matrix,
@@ -24,8 +24,9 @@ from hmapjax.geometry.so3 import (
 )
 
 __all__ = [
-    "BOX_EDGES", "CORNER_BITS", "box_corners", "crop_intrinsics", "intrinsics", "project",
-    "project_camera", "transform", "normal_matrix", "pose_from_projection", "reproject",
+    "BOX_EDGES", "CORNER_BITS", "NUM_CORNERS", "box_corners", "crop_intrinsics", "intrinsics",
+    "project", "project_camera", "transform", "normal_matrix", "pose_from_projection",
+    "reproject",
     "weighted_dlt", "weighted_dlt_with_info", "smallest_eigenvector", "refine_pose",
     "solve_pnp", "solve_pnp_with_info", "exp_map", "geodesic_angle", "look_at",
     "nearest_rotation", "quaternion_to_matrix", "random_rotation", "sample_view_sphere", "skew",

@@ -3,7 +3,10 @@
 import jax.numpy as jnp
 
 # Corner i has bits (x, y, z) = (i >> 2 & 1, i >> 1 & 1, i & 1): 0 -> min, 1 -> max.
-CORNER_BITS = jnp.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)])
+NUM_CORNERS = 8
+"""The box corners every stage agrees on: stage 1's heatmap channels, the PG's and the
+hypothesis pool's channels, CorrNet's runs (CORNER_BITS order)."""
+CORNER_BITS = jnp.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(NUM_CORNERS)])
 
 # The 12 box edges as corner index pairs (corners differing in exactly one bit), for
 # drawing pose overlays.

@@ -64,7 +64,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from hmapjax.geometry import solve_pnp_with_info, transform, weighted_dlt_with_info
+from hmapjax.geometry import NUM_CORNERS, solve_pnp_with_info, transform, weighted_dlt_with_info
 from hmapjax.geometry.pnp import REFINE_STEPS
 
 
@@ -110,9 +110,9 @@ class CorrNetConfig:
         return 5 + int(self.use_confidence) + 2 * int(self.channel_offsets)
 
 
-CHANNELS = 8
-"""A pool is channel-major: CHANNELS (the 8 box corners) runs of N_ch slots, slot 0 of each
-its selected peak (pipeline.hypotheses lays pools out so, data.correspondences too)."""
+# A pool is channel-major: NUM_CORNERS (geometry.box: the 8 box corners) runs of N_ch slots,
+# slot 0 of each its selected peak (pipeline.hypotheses lays pools out so, and
+# data.correspondences).
 
 _CONFIGS = {
     "paper": CorrNetConfig(),
@@ -180,17 +180,17 @@ class ChannelCheck(nnx.Module):
 
     def __init__(self, config: CorrNetConfig, rngs: nnx.Rngs):
         h = config.check_width
-        self.l1 = nnx.Linear(CHANNELS * 6, h, rngs=rngs)
+        self.l1 = nnx.Linear(NUM_CORNERS * 6, h, rngs=rngs)
         self.l2 = nnx.Linear(h, h, rngs=rngs)
-        self.out = nnx.Linear(h, CHANNELS, rngs=rngs)
+        self.out = nnx.Linear(h, NUM_CORNERS, rngs=rngs)
 
     def __call__(self, features, valid):
         shape = valid.shape[:-1]
-        peak = features.reshape(shape + (CHANNELS, -1, features.shape[-1]))[..., 0, :5]
-        ok = valid.reshape(shape + (CHANNELS, -1))[..., 0]
+        peak = features.reshape(shape + (NUM_CORNERS, -1, features.shape[-1]))[..., 0, :5]
+        ok = valid.reshape(shape + (NUM_CORNERS, -1))[..., 0]
         x = jnp.concatenate([jnp.where(ok[..., None], peak, 0.0),
                              ok[..., None].astype(peak.dtype)], -1)
-        x = nnx.relu(self.l1(x.reshape(shape + (CHANNELS * 6,))))
+        x = nnx.relu(self.l1(x.reshape(shape + (NUM_CORNERS * 6,))))
         return jnp.where(ok, self.out(nnx.relu(self.l2(x))), 0.0)
 
 
@@ -209,12 +209,13 @@ class CorrNet(nnx.Module):
     def __call__(self, features, valid, train: bool = False, return_channels: bool = False):
         m = valid[..., None]
         features = jnp.where(m, features, 0.0)
-        ch = jnp.zeros(valid.shape[:-1] + (CHANNELS,), features.dtype)
+        ch = jnp.zeros(valid.shape[:-1] + (NUM_CORNERS,), features.dtype)
         if self.check is not None:
             ch = self.check(features, valid)
             # The check learns from its own BCE only: the point loss's gradient through
             # this input (480 points against 8 channels) kept it at the prior.
-            per_point = jnp.repeat(jax.lax.stop_gradient(ch), valid.shape[-1] // CHANNELS, -1)
+            per_point = jnp.repeat(jax.lax.stop_gradient(ch), valid.shape[-1] // NUM_CORNERS,
+                                   -1)
             features = jnp.concatenate([features, jnp.where(valid, per_point, 0.0)[..., None]],
                                        -1)
         x = jnp.where(m, self.stem(features), 0.0)
@@ -276,7 +277,7 @@ def corrnet_features(uv, xyz, valid, xyz_centre, xyz_scale, confidence=None, *,
     return jnp.where(m, jnp.concatenate(parts, axis=-1), 0.0)
 
 
-def peak_offsets(uvn, valid, channels=CHANNELS):
+def peak_offsets(uvn, valid, channels=NUM_CORNERS):
     """Each point's normalised uv minus its channel's peak (slot 0) -> (...,N,2); 0 at masked
     points and in channels whose peak is masked. uvn (...,N,2), N = channels * N_ch."""
     shape = uvn.shape
@@ -305,7 +306,7 @@ def classification_loss(logits, inlier, valid):
             + 0.5 * jnp.sum(jnp.where(neg, l_neg, 0.0), -1) / n_neg)
 
 
-def channel_labels(inlier, valid, channels=CHANNELS):
+def channel_labels(inlier, valid, channels=NUM_CORNERS):
     """(good (...,C) bool, has_peak (...,C) bool): a channel is good when any of its valid
     points is an inlier (a wrong-peak cluster, displaced by more than R + tau, holds none;
     a right one holds ~(tau / R)^2 of its points), and counted when its peak is valid."""
@@ -444,10 +445,10 @@ def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_frac
     -> R (...,3,3), t (...,3), ok (...,) bool. ok is False for degenerate input (fewer than
     6 distinct selected 3-D points, a degenerate DLT); R, t are then finite but
     meaningless. method: the DLT's eigen-solver (geometry.linalg.smallest_eigenvector).
-    per_channel: rank within each of the CHANNELS runs (top_weight_mask); False: the pool.
+    per_channel: rank within each of the NUM_CORNERS runs (top_weight_mask); False: the pool.
     """
     sel = top_weight_mask(weights, valid, top_fraction,
-                          channels=CHANNELS if per_channel else None)
+                          channels=NUM_CORNERS if per_channel else None)
     w = jnp.where(sel, weights, 0.0)
     R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
     ok = info["valid"] & (distinct_points(xyz, sel) >= 6)

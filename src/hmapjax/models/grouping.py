@@ -81,9 +81,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from hmapjax.data.heatmaps import find_peaks, global_max
+from hmapjax.data.heatmaps import PEAK_THRESHOLD, find_peaks, global_max
+from hmapjax.geometry.box import NUM_CORNERS
 
-NUM_CHANNELS = 8
 SHORTCUT_EPS = 1e-3
 """Floor inside the shortcut's log (eq. 2): l = log(max(X, 0) + eps). 1e-3 puts empty cells
 6.9 nats below a peak of 1, and on a 32x32 grid the floor holds ~1 of each channel's mass
@@ -142,7 +142,7 @@ class GroupingConfig:
     @property
     def n_out(self) -> int:
         """N = w * w * 8, the flattened input and output size (eq. 3's N_out)."""
-        return self.grid_size**2 * NUM_CHANNELS
+        return self.grid_size**2 * NUM_CORNERS
 
 
 def _check_sizes(S, w):
@@ -289,9 +289,9 @@ class Grouping(nnx.Module):
         jax.random key, when config.dropout) -> logits (B,w,w,8) before the softmax (eq. 2:
         f(X) + l with SC, f(X) without)."""
         c = self.config
-        if heatmaps.shape[1:] != (c.heatmap_size, c.heatmap_size, NUM_CHANNELS):
+        if heatmaps.shape[1:] != (c.heatmap_size, c.heatmap_size, NUM_CORNERS):
             raise ValueError(f"heatmaps {heatmaps.shape} should be (B, {c.heatmap_size}, "
-                             f"{c.heatmap_size}, {NUM_CHANNELS})")
+                             f"{c.heatmap_size}, {NUM_CORNERS})")
         if train and self.drop is not None and key is None:
             raise ValueError("Grouping(train=True) with dropout needs key= (a jax.random key)")
         x = resample(heatmaps, c.grid_size, self.stn_theta())
@@ -305,7 +305,7 @@ class Grouping(nnx.Module):
         f = self.out(h)
         if c.shortcut:
             f = f + shortcut_term(x).reshape(B, c.n_out)
-        return f.reshape(B, c.grid_size, c.grid_size, NUM_CHANNELS)
+        return f.reshape(B, c.grid_size, c.grid_size, NUM_CORNERS)
 
 
 def count_params(config: GroupingConfig) -> int:
@@ -410,7 +410,8 @@ def _value_at(heatmaps, uv):
 
 
 @partial(jax.jit, static_argnames=("k",))
-def select_peaks(probs, heatmaps, k=8, threshold=0.1, theta=None, snap_radius=None):
+def select_peaks(probs, heatmaps, k=8, threshold=PEAK_THRESHOLD, theta=None,
+                 snap_radius=None):
     """The PG's projection per channel, on the merged heatmap's local maxima (sec. 3.2).
 
     probs (...,w,w,8) (grouping_probs), heatmaps (...,S,S,8) the merged stage-1 maps the
@@ -445,7 +446,7 @@ def select_peaks(probs, heatmaps, k=8, threshold=0.1, theta=None, snap_radius=No
     return dict(uv=uv, valid=valid, score=score)
 
 
-def max_fallback(sel, heatmaps, threshold=0.1):
+def max_fallback(sel, heatmaps, threshold=PEAK_THRESHOLD):
     """select_peaks' dict with each unsnapped channel (valid False) given the channel's
     global max (max_select), valid when above threshold: a PG selection never has fewer
     valid channels than max's (the back-end's rule, pipeline.backend.BackendConfig
@@ -457,7 +458,7 @@ def max_fallback(sel, heatmaps, threshold=0.1):
 
 
 @jax.jit
-def max_select(heatmaps, threshold=0.1):
+def max_select(heatmaps, threshold=PEAK_THRESHOLD):
     """The DeepHMap baseline (eq. 1): each channel's global maximum, as select_peaks'
     dict: uv (...,8,2) window px, valid (...,8) = score > threshold (the same test as
     find_peaks, so both selectors agree on what counts as a peak), score (...,8)."""

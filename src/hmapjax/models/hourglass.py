@@ -76,7 +76,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-NUM_CORNERS = 8
+from hmapjax.geometry.box import NUM_CORNERS
+
 GROUP_CHANNELS = 16
 """Channels per GroupNorm group (narrower layers use one group)."""
 NORMS = ("group", "batch", "none")

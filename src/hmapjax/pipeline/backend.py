@@ -92,7 +92,7 @@ class BackendConfig:
     radius: float = hypotheses.RADIUS_PX
     n_per_channel: int = hypotheses.N_PER_CHANNEL
     threshold: float = hypotheses.THRESHOLD
-    peak_threshold: float = 0.1
+    peak_threshold: float = hypotheses.THRESHOLD
     top_fraction: float | None = None
     solver: str = "eigh"
     pg_snap_cells: float = 1.5

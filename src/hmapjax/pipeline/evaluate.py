@@ -22,14 +22,14 @@ import numpy as np
 
 from hmapjax import geometry, metrics
 from hmapjax.data import bop
-from hmapjax.data.heatmaps import global_max
+from hmapjax.data.heatmaps import PEAK_THRESHOLD, global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
 from hmapjax.geometry.pnp import REFINE_STEPS
 from hmapjax.geometry.symmetry import canonical_pose
 from hmapjax.pipeline import backend
 from hmapjax.pipeline.stage1 import to_backend_size
 
-PEAK_MIN_SCORE = 0.1  # a channel whose maximum is below this has no peak (occluded corner)
+PEAK_MIN_SCORE = PEAK_THRESHOLD  # a channel whose max is below this has no peak (occluded)
 _solve_pnp = jax.jit(geometry.solve_pnp_with_info, static_argnums=(4, 5))
 """One compiled program (eager, the unrolled solver dispatches hundreds of small ops)."""
 

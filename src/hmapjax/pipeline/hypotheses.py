@@ -25,7 +25,9 @@ from math import ceil
 import jax
 import jax.numpy as jnp
 
+from hmapjax.data.heatmaps import PEAK_THRESHOLD
 from hmapjax.data.windows import window_to_image
+from hmapjax.geometry.box import NUM_CORNERS
 from hmapjax.scales import POOL_RADIUS_PX
 
 RADIUS_PX = POOL_RADIUS_PX
@@ -34,7 +36,7 @@ fig. 7: accuracy saturates at 10 px)."""
 N_PER_CHANNEL = 60
 """Samples per channel N_ch (fig. 7: going from 60 to 80 or more barely changes accuracy);
 8 * 60 = 480 correspondences."""
-THRESHOLD = 0.1
+THRESHOLD = PEAK_THRESHOLD
 """Minimum heatmap confidence of a sampled pixel; the GT heatmaps have a max of 1, and with
 their sigma of 4 px the pixels above 0.1 lie within 8.6 px of a peak, inside R
 (data.heatmaps.SIGMA)."""
@@ -42,10 +44,9 @@ MAX_PER_CHANNEL = 256
 """Largest N_ch accepted: 8 * 256 = 2048 correspondences. A (2R + 1)^2 = 441-pixel POI at
 R = 10 holds ~314 pixels inside the disc, so more samples than this only add masked slots,
 while CorrNet's cost and memory grow linearly with the pool."""
-NUM_CHANNELS = 8
 
 
-def check_pool_size(n_per_channel: int, num_channels: int = NUM_CHANNELS) -> None:
+def check_pool_size(n_per_channel: int, num_channels: int = NUM_CORNERS) -> None:
     """ValueError unless 1 <= n_per_channel <= MAX_PER_CHANNEL."""
     if not 1 <= int(n_per_channel) <= MAX_PER_CHANNEL:
         raise ValueError(

@@ -28,7 +28,7 @@ from hmapjax import metrics
 from hmapjax.data.correspondences import WINDOW_SCALE
 from hmapjax.data.heatmap_cache import dequantise, read_cache
 from hmapjax.data.heatmap_sim import SimConfig, random_corner_uv, simulate_heatmaps
-from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, global_max
+from hmapjax.data.heatmaps import PEAK_THRESHOLD, SIGMA, corner_heatmaps, global_max
 from hmapjax.models import grouping
 from hmapjax.scales import FPS_RADIUS_PX
 from hmapjax.train.config import ConfigError
@@ -58,7 +58,7 @@ def grouping_defaults() -> ml_collections.ConfigDict:
         learn_stn=False, dropout_rate=0.5, sigma=SIGMA, source="sim",
         sim={f: getattr(sim, f) for f in sim.__dataclass_fields__},
         window_scale=WINDOW_SCALE, cache="", eval_cache="", holdout=0.1, eval_size=256,
-        threshold=0.1, k=8, fps_radius=FPS_RADIUS_PX,
+        threshold=PEAK_THRESHOLD, k=8, fps_radius=FPS_RADIUS_PX,
     ))
 
 
