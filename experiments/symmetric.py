@@ -23,9 +23,7 @@ canonical symmetric equivalent (geometry/symmetry.py), scored on val windows.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -53,7 +51,7 @@ def dataset(out: Path, log=print) -> Path:
 
 
 def train_one(data: Path, workdir: Path, obj_id: int, canonical: bool, steps=None, log=print):
-    from hmapjax.train import load_config, train
+    from demo import _train  # experiments/demo.py: train a stage unless finished, timed
 
     over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
             f"--config.heatmap.obj_id={obj_id}", "--config.heatmap.eval_splits=('val',)",
@@ -62,19 +60,13 @@ def train_one(data: Path, workdir: Path, obj_id: int, canonical: bool, steps=Non
     if steps:
         over += [f"--config.steps={steps}", f"--config.eval_every={steps}",
                  f"--config.ckpt_every={max(1, steps // 2)}"]
-    config = load_config(f"{REPO / 'experiments' / 'heatmap.py'}:demo", over)
-    if (workdir / "checkpoints" / str(config.steps)).is_dir():
-        log(f"{workdir}: done, reused")
-        return
-    t0 = time.perf_counter()
-    train(config, workdir)
-    log(f"{workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
+    _train("heatmap.py:demo", over, workdir, log)
 
 
 def last_eval(workdir: Path) -> dict:
-    rows = [json.loads(x) for x in (workdir / "log.jsonl").read_text().splitlines()]
-    evals = [r["eval"] for r in rows if "eval" in r]
-    return {k.removeprefix("val/"): v for k, v in evals[-1].items()} if evals else {}
+    from demo import _last_eval
+
+    return {k.removeprefix("val/"): v for k, v in _last_eval(workdir).items()}
 
 
 def table(out: Path, objects) -> str:

@@ -400,6 +400,10 @@ def grouping_loss(logits, target_heatmaps, channel_mask, softmax: str = "channel
 
 # -- selection -----------------------------------------------------------------------------
 
+SNAP_CELLS = 1.5
+"""select_peaks' default snap radius in cells (module docstring, "snap_radius")."""
+
+
 def _value_at(heatmaps, uv):
     """Heatmap values (...,C) at the nearest pixel of uv (...,C,2) (clipped to the map)."""
     S0, S1 = heatmaps.shape[-3], heatmaps.shape[-2]
@@ -418,7 +422,7 @@ def select_peaks(probs, heatmaps, k=8, threshold=PEAK_THRESHOLD, theta=None,
     PG saw; theta (...,2,3) its learned transform (None: identity). Per channel: the
     argmax cell -> window pixels (cell_to_window) -> the nearest of the channel's top-k
     local maxima above threshold (data.heatmaps.find_peaks, sub-pixel) within
-    snap_radius px (None: 1.5 cells, 1.5 S / w). -> dict
+    snap_radius px (None: SNAP_CELLS cells, SNAP_CELLS * S / w). -> dict
       uv (...,8,2) float32 window px: the snapped peak, or the mapped cell centre when
         no local maximum qualifies;
       valid (...,8) bool: snapped (module docstring: an unsnapped channel keeps its
@@ -437,7 +441,7 @@ def select_peaks(probs, heatmaps, k=8, threshold=PEAK_THRESHOLD, theta=None,
     d2 = jnp.where(peaks["mask"], d2, jnp.inf)
     j = jnp.argmin(d2, axis=-1)
     best = jnp.take_along_axis(d2, j[..., None], axis=-1)[..., 0]
-    r = 1.5 * S / w if snap_radius is None else snap_radius
+    r = SNAP_CELLS * S / w if snap_radius is None else snap_radius
     valid = best <= jnp.asarray(r, jnp.float32) ** 2
     puv = jnp.take_along_axis(peaks["uv"], j[..., None, None], axis=-2)[..., 0, :]
     pscore = jnp.take_along_axis(peaks["score"], j[..., None], axis=-1)[..., 0]

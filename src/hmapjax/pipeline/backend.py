@@ -95,7 +95,7 @@ class BackendConfig:
     peak_threshold: float = hypotheses.THRESHOLD
     top_fraction: float | None = None
     solver: str = "eigh"
-    pg_snap_cells: float = 1.5
+    pg_snap_cells: float = grouping_lib.SNAP_CELLS
     pg_unsnapped: str = "max"
 
 
