@@ -27,12 +27,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax.data.correspondences import LINEMOD_K
 from hmapjax.data.heatmaps import corner_heatmaps, global_max
 from hmapjax.geometry import box_corners, crop_intrinsics, project, sample_view_sphere
 from hmapjax.models import corrnet
 from hmapjax.pipeline.baselines import ransac_pnp
 from hmapjax.pipeline.hypotheses import hypothesis_pool
+from hmapjax.synth.presets import LINEMOD_K
 
 SIZE = 128
 GOAL = 10.0

@@ -1,4 +1,4 @@
-"""The jnp z-buffer rasteriser (hmapjax.data.render) against plain references, in one run.
+"""The jnp z-buffer rasteriser (hmapjax.synth.render) against plain references, in one run.
 
     python benchmarks/bench_render.py                 # B=64 crops, 5 rounds
     python benchmarks/bench_render.py --batch 16 --rounds 3 --naive   # + the naive jnp test
@@ -25,8 +25,8 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from hmapjax.data.render import EXTRA_TILES, prepare_mesh, render, stack_meshes
 from hmapjax.geometry.camera import crop_intrinsics, project
+from hmapjax.synth.render import EXTRA_TILES, prepare_mesh, render, stack_meshes
 
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]],
                 np.float32)

@@ -116,8 +116,8 @@ chosen on this val split), lm-tiny with 30 frames per scene (val: 30 windows of 
 def make_dataset(root: Path, name: str) -> Path:
     from demo import demo_preset
 
-    from hmapjax.data.presets import with_frames
-    from hmapjax.data.scenes import synthesize
+    from hmapjax.synth.presets import with_frames
+    from hmapjax.synth.scenes import synthesize
 
     spec = DATASETS[name]
     preset = demo_preset() if spec is None else with_frames(name, **spec)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hmapjax.data import bop
+from hmapjax import bop
 from hmapjax.viz import project_np
 
 SCALES = (1.0, 1.2, 1.5, 2.0)

@@ -46,7 +46,7 @@ QUICK_FRAMES = {"train": 3, "val": 2, "test": 3}
 
 def demo_preset(quick: bool = False):
     """The demo's lmo-tiny preset (frames per split of DEMO_FRAMES or QUICK_FRAMES)."""
-    from hmapjax.data.presets import with_frames
+    from hmapjax.synth.presets import with_frames
 
     return with_frames("lmo-tiny", **(QUICK_FRAMES if quick else DEMO_FRAMES))
 
@@ -128,9 +128,9 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     generating OUT/lmo-tiny. stage1_steps: stage 1's steps instead of heatmap.py:demo's
     (a new OUT then: a finished run's schedule length is part of its config)."""
     from hmapjax.data.heatmap_cache import read_manifest
-    from hmapjax.data.scenes import synthesize
     from hmapjax.pipeline import harness, report
     from hmapjax.pipeline.grouping_data import write_stage1_cache
+    from hmapjax.synth.scenes import synthesize
 
     out = Path(out)
     t_all = time.perf_counter()

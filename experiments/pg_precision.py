@@ -62,7 +62,7 @@ def analyse(run, dataset, split="val", obj_id=None, max_windows=None, seed=0):
     gt = win.uv * f + (f - 1) / 2
     inside = np.asarray(corner_inside(jnp.asarray(gt, jnp.float32), BACKEND_SIZE))
     model = est.models_info[obj_id]
-    from hmapjax.data import bop
+    from hmapjax import bop
 
     mesh = bop.load_models(Path(dataset) / "models", [obj_id])[obj_id]
     out = {"windows": len(win.ids), "channels": int(inside.sum()), "obj_id": obj_id}

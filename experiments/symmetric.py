@@ -40,8 +40,8 @@ METRICS = (("peak_err_px", "median peak error", "{:.1f} px"),
 
 
 def dataset(out: Path, log=print) -> Path:
-    from hmapjax.data.presets import with_frames
-    from hmapjax.data.scenes import synthesize
+    from hmapjax.synth.presets import with_frames
+    from hmapjax.synth.scenes import synthesize
 
     data = out / "lmo-sym"
     if not (data / "val").is_dir() or not (data / "hmapjax_synth_files.json").exists():
@@ -89,8 +89,7 @@ def paired(out: Path, data: Path, obj_id: int) -> str:
     """raw vs canonical per val window: DeepHMap's RANSAC at 2-D(-S) 5 px and ADD-S 0.1 d,
     the canonical - raw difference with its 95% paired-bootstrap interval (the same
     windows, the same evaluation as the runs' logs)."""
-    from hmapjax import metrics
-    from hmapjax.data import bop
+    from hmapjax import bop, metrics
     from hmapjax.pipeline import evaluate as ev
     from hmapjax.pipeline.estimator import Estimator
     from hmapjax.pipeline.stage1 import merged_heatmaps

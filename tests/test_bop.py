@@ -1,4 +1,4 @@
-"""BOP-format reader and writers (hmapjax.data.bop): round trips, real-BOP-style folders,
+"""BOP-format reader and writers (hmapjax.bop): round trips, real-BOP-style folders,
 error messages and atomic writes."""
 
 import json
@@ -11,8 +11,8 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
-from hmapjax.data import bop, bop_write
-from hmapjax.data.bop import (
+from hmapjax import bop
+from hmapjax.bop import (
     RESULTS_HEADER,
     BOPFormatError,
     Camera,
@@ -24,6 +24,7 @@ from hmapjax.data.bop import (
     SceneImage,
     TestTarget,
 )
+from hmapjax.bop import write as bop_write
 
 H, W = 24, 32
 

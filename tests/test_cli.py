@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from hmapjax import cli, geometry
-from hmapjax.data import bop
+from hmapjax import bop, cli, geometry
 
 ROOT = Path(__file__).resolve().parents[1]
 

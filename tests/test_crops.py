@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hmapjax.data import bop
+from hmapjax import bop
 from hmapjax.data.crops import (
     CropConfig,
     fibonacci_views,
@@ -20,8 +20,8 @@ from hmapjax.data.crops import (
     rendered_crop,
     stage1_batch,
 )
-from hmapjax.data.objects import procedural_models
-from hmapjax.data.render import prepare_mesh, render
+from hmapjax.synth.objects import procedural_models
+from hmapjax.synth.render import prepare_mesh, render
 
 CFG = CropConfig(size=64)  # smaller than the paper's 128: same code, faster tests
 OBJ = 3

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hmapjax.data import bop
+from hmapjax import bop
 from hmapjax.data.heatmaps import corner_heatmaps
 from hmapjax.pipeline import evaluate as ev
 

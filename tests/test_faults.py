@@ -1,5 +1,5 @@
 """Fault injection: damaged copies of the lmo_tiny dataset through `hmapjax check-bop`
-(hmapjax.data.bop_check) and the loaders the pipeline reads with (hmapjax.data.bop,
+(hmapjax.bop.check) and the loaders the pipeline reads with (hmapjax.bop,
 pipeline.evaluate.oracle_windows).
 
 Each case copies the parts of the shared `lmo_tiny` fixture it needs into tmp_path (the
@@ -18,8 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hmapjax import cli
-from hmapjax.data import bop
+from hmapjax import bop, cli
 
 SCENE = "test/000002"  # lmo_tiny's test scene: 6 images of 5 GT instances (objects 1-5)
 TRAIN_SCENE = "train/000003"  # one image, one instance of object 3
@@ -297,7 +296,7 @@ def test_check_bop_samples_images_and_all_images_decodes_every_one(lmo_tiny, tmp
                                                                   capsys):
     """A truncated PNG (intact header) in an image the default sample skips: every image's
     header is read (size, bit depth), only --all-images decodes them all."""
-    from hmapjax.data import bop_check
+    from hmapjax.bop import check as bop_check
 
     ids = list(range(6))
     sampled = bop_check.sample_ids(ids, bop_check.SAMPLE_IMAGES)

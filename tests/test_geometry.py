@@ -18,7 +18,7 @@ import pytest
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from hmapjax.data.correspondences import LINEMOD_K, corner_correspondences
+from hmapjax.data.correspondences import corner_correspondences
 from hmapjax.geometry import (
     BOX_EDGES,
     CORNER_BITS,
@@ -56,6 +56,7 @@ from hmapjax.geometry.linalg import (
     inv3,
     matmul,
 )
+from hmapjax.synth.presets import LINEMOD_K
 
 FX, FY, CX, CY = 572.4114, 573.57043, 325.2611, 242.04899
 K_NP = np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])

@@ -11,9 +11,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from hmapjax import cli
-from hmapjax.data import bop, bop_write, objects
-from hmapjax.data.bop_types import BOPFormatError, model_diameter
+from hmapjax import bop, cli
+from hmapjax.bop import write as bop_write
+from hmapjax.bop.types import BOPFormatError, model_diameter
+from hmapjax.synth import objects
 
 # ----------------------------------------------------------------------------- helpers
 

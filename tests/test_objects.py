@@ -1,4 +1,4 @@
-"""Procedural object library and mesh import (hmapjax.data.objects): sizes, centring,
+"""Procedural object library and mesh import (hmapjax.synth.objects): sizes, centring,
 colour patterns, the symmetries that ModelInfo declares, BOP round trips, import errors."""
 
 import os
@@ -9,8 +9,10 @@ import trimesh
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from hmapjax.data import bop, bop_write, objects
-from hmapjax.data.bop_types import BOPFormatError, model_diameter
+from hmapjax import bop
+from hmapjax.bop import write as bop_write
+from hmapjax.bop.types import BOPFormatError, model_diameter
+from hmapjax.synth import objects
 
 SYMMETRIC = ("can", "eggbox")
 ASYMMETRIC = tuple(n for n in objects.LIBRARY if n not in SYMMETRIC)

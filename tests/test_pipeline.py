@@ -14,9 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hmapjax import cli
-from hmapjax.data import bop
-from hmapjax.data.bop_write import write_camera, write_image, write_scene
+from hmapjax import bop, cli
+from hmapjax.bop.write import write_camera, write_image, write_scene
 from hmapjax.pipeline.backend import METHODS
 from hmapjax.pipeline.baselines import RANSAC_DEFINITION
 

@@ -1,4 +1,4 @@
-"""Tests for hmapjax.data.render against closed forms: ray-plane depth, box faces and the
+"""Tests for hmapjax.synth.render against closed forms: ray-plane depth, box faces and the
 convex polygon of a box's projected corners (cv2.pointPolygonTest at pixel centres), the
 projected area of a sphere (an ellipse: the conic of its tangent cone), occlusion, and
 mesh vertices projected by geometry.project.
@@ -17,8 +17,8 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from hmapjax.data.render import prepare_mesh, render, stack_meshes
 from hmapjax.geometry.camera import crop_intrinsics, project
+from hmapjax.synth.render import prepare_mesh, render, stack_meshes
 
 H, W, NF = 96, 128, 4096
 K_SMALL = np.array([[150.0, 0.0, 63.5], [0.0, 150.0, 47.5], [0.0, 0.0, 1.0]], np.float32)

@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hmapjax import cli
-from hmapjax.data import bop, scenes
-from hmapjax.data.presets import PRESETS, SynthError
+from hmapjax import bop, cli
+from hmapjax.synth import scenes
+from hmapjax.synth.presets import PRESETS, SynthError
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +212,7 @@ def test_every_preset_writes_a_val_split_of_its_own(lmo_tiny, lm_tiny):
 
 
 def test_split_frames_are_set_per_split(tmp_path):
-    from hmapjax.data.presets import with_frames
+    from hmapjax.synth.presets import with_frames
 
     p = with_frames("lmo-tiny", 3, test=2, val=1)
     assert (p.train_frames, p.test_frames, p.n_val) == (3, 2, 1)

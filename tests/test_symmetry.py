@@ -10,7 +10,6 @@ from scipy.spatial.transform import Rotation
 
 from hmapjax import metrics
 from hmapjax.data.crops import corner_targets, target_symmetries
-from hmapjax.data.objects import procedural_models
 from hmapjax.geometry.symmetry import (
     CONTINUOUS_STEPS,
     canonical_pose,
@@ -18,6 +17,7 @@ from hmapjax.geometry.symmetry import (
     symmetry_transforms,
     window_rotation,
 )
+from hmapjax.synth.objects import procedural_models
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]], np.float32)
 MODELS = procedural_models(["can", "eggbox", "ape"])

@@ -302,8 +302,8 @@ def part_sweep(p: Part):
 
 def part_train(p: Part):
     from bench_stage1_learning import run_recipe
-    from hmapjax.data.presets import PRESETS, with_frames
-    from hmapjax.data.scenes import synthesize
+    from hmapjax.synth.presets import PRESETS, with_frames
+    from hmapjax.synth.scenes import synthesize
 
     t0 = time.perf_counter()
     root = Path(tempfile.mkdtemp(prefix="hmapjax-device-"))  # data and runs do not come back

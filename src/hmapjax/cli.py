@@ -18,9 +18,9 @@ def _cmd_info(args):
 
 
 def _cmd_check_bop(args):
-    """Check every file of a BOP dataset that hmapjax reads (data/bop_check.py): a summary,
+    """Check every file of a BOP dataset that hmapjax reads (bop/check.py): a summary,
     then every problem as `FILE: key ...: message`, then the count; rc 1 on any problem."""
-    from hmapjax.data import bop_check
+    from hmapjax.bop import check as bop_check
 
     root = Path(args.dataset)
     rep = bop_check.inspect_dataset(root, models=args.models, splits=args.splits,
@@ -45,8 +45,8 @@ def _cmd_check_bop(args):
 
 
 def _cmd_synth(args):
-    from hmapjax.data.presets import with_frames
-    from hmapjax.data.scenes import synthesize
+    from hmapjax.synth.presets import with_frames
+    from hmapjax.synth.scenes import synthesize
 
     preset = with_frames(args.preset, args.frames, train=args.train_frames,
                          val=args.val_frames, test=args.test_frames)
@@ -67,8 +67,8 @@ def _cmd_import_mesh(args):
     """Add one mesh to a BOP models/ folder; the other models' files stay as they are."""
     import warnings
 
-    from hmapjax.data.bop_write import add_model, check_new_model
-    from hmapjax.data.objects import MeshImportWarning, import_mesh
+    from hmapjax.bop.write import add_model, check_new_model
+    from hmapjax.synth.objects import MeshImportWarning, import_mesh
 
     models_dir = Path(args.out)
     if not args.replace:  # before the (possibly slow) import; add_model checks again
@@ -150,7 +150,7 @@ def build_parser():
                         "the first, the last and evenly spaced ones; the other files' headers "
                         "are read for their size)")
     p.set_defaults(fn=_cmd_check_bop)
-    from hmapjax.data.presets import PRESETS
+    from hmapjax.synth.presets import PRESETS
 
     p = sub.add_parser("synth", help="write a synthetic LineMOD-like BOP dataset")
     p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
@@ -220,8 +220,8 @@ def main(argv=None):
     try:
         return args.fn(args)
     except Exception as e:  # a readable one-line error for bad input, not a traceback
-        from hmapjax.data.bop import BOPFormatError
-        from hmapjax.data.presets import SynthError
+        from hmapjax.bop import BOPFormatError
+        from hmapjax.synth.presets import SynthError
         from hmapjax.train.config import ConfigError
 
         errors = (BOPFormatError, SynthError, ConfigError)

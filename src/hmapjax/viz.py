@@ -1,7 +1,7 @@
 """Pictures for people: pose overlays, windows with their target heatmaps, training crops.
 
 Drawing is OpenCV on uint8 RGB arrays (no matplotlib state); the caller writes the result
-with data.bop_write.write_image. Used by `hmapjax preview` and the demo.
+with bop.write.write_image. Used by `hmapjax preview` and the demo.
 """
 
 from __future__ import annotations

@@ -17,10 +17,7 @@ from hmapjax.geometry.box import box_corners
 from hmapjax.geometry.camera import crop_intrinsics, project, transform
 from hmapjax.geometry.so3 import sample_view_sphere
 from hmapjax.scales import POOL_RADIUS_PX, SIGMA_PX
-
-# LineMOD's camera and working distances (mm): the default scene these sets imitate.
-LINEMOD_K = ((572.4114, 0.0, 325.2611), (0.0, 573.57043, 242.04899), (0.0, 0.0, 1.0))
-LINEMOD_DISTANCE = (600.0, 1200.0)
+from hmapjax.synth.presets import LINEMOD_DISTANCE, LINEMOD_K
 
 
 def corner_correspondences(key, batch, mins, sizes, K=LINEMOD_K, n_per_corner=60,

@@ -16,10 +16,10 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from hmapjax.data import bop
-from hmapjax.data.bop_write import atomic_write
+from hmapjax import bop
+from hmapjax.bop.write import atomic_write
 from hmapjax.data.crops import CropConfig, load_object_frames, stage1_batch
-from hmapjax.data.render import prepare_mesh
+from hmapjax.synth.render import prepare_mesh
 
 KEYS = ("images", "mask", "uv", "synthetic")
 

@@ -22,10 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax.data import bop
-from hmapjax.data.backgrounds import background
-from hmapjax.data.correspondences import LINEMOD_K as _LINEMOD_K
-from hmapjax.data.render import render
+from hmapjax import bop
 from hmapjax.data.windows import (
     WINDOW_SIZE,
     image_to_window,
@@ -36,6 +33,9 @@ from hmapjax.data.windows import (
 )
 from hmapjax.geometry import crop_intrinsics, exp_map, look_at, project
 from hmapjax.geometry.symmetry import canonical_pose
+from hmapjax.synth.backgrounds import background
+from hmapjax.synth.presets import LINEMOD_K as _LINEMOD_K
+from hmapjax.synth.render import render
 
 
 @dataclass(frozen=True)

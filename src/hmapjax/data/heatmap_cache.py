@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hmapjax.data.bop_write import atomic_write
+from hmapjax.bop.write import atomic_write
 
 FORMAT = "hmapjax-heatmap-cache"
 VERSION = 1

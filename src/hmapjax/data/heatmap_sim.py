@@ -30,9 +30,10 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from hmapjax.data.correspondences import LINEMOD_DISTANCE, LINEMOD_K, WINDOW_SCALE, _window_camera
+from hmapjax.data.correspondences import WINDOW_SCALE, _window_camera
 from hmapjax.data.heatmaps import SIGMA, corner_heatmaps
 from hmapjax.geometry import NUM_CORNERS, box_corners, project, quaternion_to_matrix
+from hmapjax.synth.presets import LINEMOD_DISTANCE, LINEMOD_K
 
 
 @jax.tree_util.register_dataclass

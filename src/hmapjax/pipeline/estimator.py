@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax.data import bop
+from hmapjax import bop
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size

@@ -20,8 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax import geometry, metrics
-from hmapjax.data import bop
+from hmapjax import bop, geometry, metrics
 from hmapjax.data.heatmaps import PEAK_THRESHOLD, global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
 from hmapjax.geometry.pnp import REFINE_STEPS

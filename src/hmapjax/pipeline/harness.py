@@ -22,8 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from hmapjax import metrics
-from hmapjax.data import bop
+from hmapjax import bop, metrics
 from hmapjax.models import grouping
 from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.estimator import Estimator, Stage1, check_image_camera

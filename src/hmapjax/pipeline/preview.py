@@ -15,13 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax import viz
-from hmapjax.data import bop
-from hmapjax.data.bop_write import write_image
+from hmapjax import bop, viz
+from hmapjax.bop.write import write_image
 from hmapjax.data.crops import CropConfig, load_object_frames, stage1_batch
 from hmapjax.data.heatmaps import corner_heatmaps
-from hmapjax.data.render import prepare_mesh
 from hmapjax.data.windows import crop_window, square_box
+from hmapjax.synth.render import prepare_mesh
 
 
 def preview(dataset_dir, out_png, split="test", scene_id=None, im_id=None, crops=8, seed=0):

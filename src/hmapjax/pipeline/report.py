@@ -12,7 +12,7 @@
     runtime.md                 per-stage milliseconds on this device (table 4)
     summary.json               the numbers above, machine-readable
 
-Every file goes to a temporary name and is renamed (data.bop_write.atomic_write).
+Every file goes to a temporary name and is renamed (bop.write.atomic_write).
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ import jax.numpy as jnp
 import matplotlib
 import numpy as np
 
-from hmapjax import viz
-from hmapjax.data import bop
-from hmapjax.data.bop_write import atomic_write, write_results_csv
+from hmapjax import bop, viz
+from hmapjax.bop.write import atomic_write, write_results_csv
 from hmapjax.data.heatmaps import corner_inside
 from hmapjax.metrics import false_projection_selections, paired_bootstrap
 from hmapjax.pipeline.backend import METHODS

@@ -66,7 +66,7 @@ def resolve_box(cc) -> None:
     """Set cc.mins / cc.sizes from cc.dataset's models_info.json entry of cc.obj_id (no-op
     when obj_id is 0). ConfigError naming the key when the dataset or the object is
     missing."""
-    from hmapjax.data import bop
+    from hmapjax import bop
     from hmapjax.train.config import ConfigError
 
     obj_id = int(cc.get("obj_id", 0) or 0)

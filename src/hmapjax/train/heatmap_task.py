@@ -24,7 +24,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from hmapjax.data import bop
+from hmapjax import bop
 from hmapjax.data.crop_pool import build_crop_pool, load_pool, save_pool
 from hmapjax.data.crops import CropConfig
 from hmapjax.data.heatmaps import corner_heatmaps, corner_inside
@@ -103,7 +103,7 @@ class HeatmapTask:
             if not hc.synth_preset:
                 raise bop.BOPFormatError(f"{root}: no BOP dataset there (set "
                                          "config.heatmap.synth_preset to make one)")
-            from hmapjax.data.scenes import synthesize
+            from hmapjax.synth.scenes import synthesize
 
             synthesize(root, hc.synth_preset, seed=hc.synth_seed,
                        frames=hc.synth_frames or None)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from hmapjax.data.bop_types import BOPFormatError, Model
+from hmapjax.bop.types import BOPFormatError, Model
 
 __all__ = ["LIBRARY", "MeshImportError", "MeshImportWarning", "import_mesh", "make_mesh",
            "procedural_models"]

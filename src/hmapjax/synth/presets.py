@@ -1,9 +1,13 @@
-"""Presets of the synthetic dataset generator (data/scenes.py), importable without JAX so
+"""Presets of the synthetic dataset generator (synth/scenes.py), importable without JAX so
 that the CLI can list them quickly."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+
+# LineMOD's camera and working distances (mm): the default scene the synthetic sets imitate.
+LINEMOD_K = ((572.4114, 0.0, 325.2611), (0.0, 573.57043, 242.04899), (0.0, 0.0, 1.0))
+LINEMOD_DISTANCE = (600.0, 1200.0)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Field names and units follow bop_toolkit's ``docs/bop_datasets_format.md``
 (https://github.com/thodan/bop_toolkit): lengths in mm, ``R`` maps model to camera
-coordinates (``x_cam = R @ x_model + t``). Import these from :mod:`hmapjax.data.bop`.
+coordinates (``x_cam = R @ x_model + t``). Import these from :mod:`hmapjax.bop`.
 """
 
 from __future__ import annotations

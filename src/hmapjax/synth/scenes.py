@@ -5,11 +5,11 @@ frame), so any frame can be regenerated alone and a resumed run writes the same 
 objects stand upright on a table plane (world z up) at random yaw; a camera on the upper
 view sphere around a look-at point, at LineMOD's working distances, looks down at them with
 a small in-plane roll (LineMOD was recorded hand-held around a marker board). Rendering
-(data/render.py, one compiled function for the whole dataset) draws the objects with
-exact mutual occlusion over a procedural background (data/backgrounds.py), with a random
+(synth/render.py, one compiled function for the whole dataset) draws the objects with
+exact mutual occlusion over a procedural background (synth/backgrounds.py), with a random
 light and a little sensor noise.
 
-Presets (data/presets.py):
+Presets (synth/presets.py):
 - ``lm``: like LineMOD's test set, one scene per object (scene_id = obj_id), one annotated
   target per frame near the image centre, distractor objects around it placed away from
   the line of sight, so occlusion is rare; like real LineMOD, distractors have no GT.
@@ -41,9 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from hmapjax.data import bop
-from hmapjax.data.backgrounds import background
-from hmapjax.data.bop_write import (
+from hmapjax import bop
+from hmapjax.bop.write import (
     write_camera,
     write_depth,
     write_image,
@@ -53,9 +52,9 @@ from hmapjax.data.bop_write import (
     write_scene,
     write_test_targets,
 )
-from hmapjax.data.correspondences import LINEMOD_K
-from hmapjax.data.presets import LMO_SCENE_ID, Preset, SynthError, with_frames
-from hmapjax.data.render import prepare_mesh, render, stack_meshes
+from hmapjax.synth.backgrounds import background
+from hmapjax.synth.presets import LINEMOD_K, LMO_SCENE_ID, Preset, SynthError, with_frames
+from hmapjax.synth.render import prepare_mesh, render, stack_meshes
 
 MANIFEST = "hmapjax_synth.json"
 FILES_RECORD = "hmapjax_synth_files.json"
@@ -369,7 +368,7 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
     splits; models_dir: BOP models (models_info.json + obj_XXXXXX.ply) to use instead of the
     procedural library. Deterministic in (preset, seed, frames, models).
     """
-    from hmapjax.data.objects import procedural_models
+    from hmapjax.synth.objects import procedural_models
 
     if frames is not None and frames < 1:
         raise SynthError(f"--frames must be >= 1, got {frames}")

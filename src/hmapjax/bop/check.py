@@ -5,7 +5,7 @@ naming its file and key: the body of `hmapjax check-bop`.
                   sample=SAMPLE_IMAGES) -> list[Problem]
     inspect_dataset(...) -> Report  (the problems, the models that loaded, split counts)
 
-Unlike the loaders of hmapjax.data.bop, which raise BOPFormatError at the first bad value
+Unlike the loaders of hmapjax.bop, which raise BOPFormatError at the first bad value
 (the rest of the code uses them), the checker parses each file entry by entry with the
 same parsers and records a Problem for each bad entry and value, then goes on. It checks:
 
@@ -56,8 +56,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hmapjax.data import bop
-from hmapjax.data.bop import BOPFormatError
+from hmapjax import bop
+from hmapjax.bop import BOPFormatError, read
 
 SAMPLE_IMAGES = 5
 """Images per scene decoded in full by default: the first, the last and evenly spaced ones
@@ -191,7 +191,7 @@ class _Checker:
         """(raw, {id: entry}) of a JSON object keyed by ids, or None (a problem recorded)."""
         try:
             raw = bop.read_json(path)
-            return bop._id_map(raw, path, what)
+            return read._id_map(raw, path, what)
         except BOPFormatError as e:
             self.caught(e)
             return None
@@ -238,7 +238,7 @@ class _Checker:
         for obj_id, d in entries.items():
             where = f"object '{obj_id}'"
             try:
-                info = bop._parse_model_info(obj_id, d, f"{path}: {where}")
+                info = read._parse_model_info(obj_id, d, f"{path}: {where}")
             except BOPFormatError as e:
                 self.caught(e)
                 continue
@@ -247,7 +247,7 @@ class _Checker:
                 self.add(path, where, msg)
             ply = bop.model_path(mdir, obj_id)
             try:
-                vertices, faces, colors = bop._load_mesh(ply)
+                vertices, faces, colors = read._load_mesh(ply)
             except BOPFormatError as e:
                 self.caught(e)
                 continue
@@ -284,7 +284,7 @@ class _Checker:
         if not path.exists():
             return
         try:
-            cam = bop._parse_camera(bop.read_json(path), path)
+            cam = read._parse_camera(bop.read_json(path), path)
         except BOPFormatError as e:
             self.caught(e)
             return
@@ -326,7 +326,7 @@ class _Checker:
         for im_id, c in entries.items():
             where = f"image '{im_id}'"
             try:
-                im = bop._parse_scene_image(im_id, c, f"{path}: {where}")
+                im = read._parse_scene_image(im_id, c, f"{path}: {where}")
             except BOPFormatError as e:
                 self.caught(e)
                 images[im_id] = None
@@ -355,7 +355,7 @@ class _Checker:
             for i, e in enumerate(lst):
                 w = f"{where}, entry {i}"
                 try:
-                    g = bop._parse_gt(e, f"{path}: {w}")
+                    g = read._parse_gt(e, f"{path}: {w}")
                 except BOPFormatError as err:
                     self.caught(err)
                     out[im_id].append(None)
@@ -405,7 +405,7 @@ class _Checker:
             for i, e in enumerate(lst):
                 w = f"{where}, entry {i}"
                 try:
-                    info = bop._parse_gt_info(e, f"{path}: {w}")
+                    info = read._parse_gt_info(e, f"{path}: {w}")
                 except BOPFormatError as err:
                     self.caught(err)
                     continue
@@ -466,7 +466,7 @@ class _Checker:
             flags = {"rgb": cv2.IMREAD_COLOR, "depth": cv2.IMREAD_UNCHANGED,
                      "mask": cv2.IMREAD_GRAYSCALE}[kind]
             try:
-                im = bop._read_image(path, flags)
+                im = read._read_image(path, flags)
             except BOPFormatError as e:
                 self.caught(e)
                 return None

@@ -1,4 +1,4 @@
-"""Writers for datasets in the BOP format; import them from :mod:`hmapjax.data.bop`.
+"""Writers for datasets in the BOP format; import them from :mod:`hmapjax.bop`.
 
 Files match what bop_toolkit writes (``docs/bop_datasets_format.md``,
 https://github.com/thodan/bop_toolkit), so hmapjax's synthetic data loads with the same
@@ -23,7 +23,7 @@ from typing import IO, Any
 import cv2
 import numpy as np
 
-from hmapjax.data.bop_types import (
+from hmapjax.bop.types import (
     RESULTS_HEADER,
     BOPFormatError,
     Camera,
@@ -169,7 +169,7 @@ def write_models(models_dir, models) -> Path:
 
 def _models_info_raw(models_dir) -> dict[str, Any]:
     """``models_dir/models_info.json`` as raw JSON ({} when absent), untouched otherwise."""
-    from hmapjax.data.bop import read_json  # deferred: bop imports this module
+    from hmapjax.bop.read import read_json  # deferred: read imports this module
 
     path = Path(models_dir) / "models_info.json"
     if not path.exists():

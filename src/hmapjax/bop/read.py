@@ -1,4 +1,4 @@
-"""Read (and, re-exported from :mod:`hmapjax.data.bop_write`, write) BOP-format datasets.
+"""Read (and, re-exported from :mod:`hmapjax.bop.write`, write) BOP-format datasets.
 
 BOP is the layout of LineMOD, Occluded LineMOD, YCB-Video and the other datasets of the
 BOP benchmark; field names follow bop_toolkit's ``docs/bop_datasets_format.md``
@@ -7,8 +7,8 @@ coordinates (``x_cam = R @ x_model + t``), image ids and object ids are ints. Ev
 with the data on disk raises :class:`BOPFormatError` naming the file and the key, values the
 rest of the code cannot use included (a non-finite or non-positive diameter, size_*, fx, fy
 or depth_scale; the ``*_problems`` functions list them), at the first one;
-:mod:`hmapjax.data.bop_check` (``hmapjax check-bop``) collects every problem of a folder
-instead. The record types live in :mod:`hmapjax.data.bop_types`; this module is the one to
+:mod:`hmapjax.bop.check` (``hmapjax check-bop``) collects every problem of a folder
+instead. The record types live in :mod:`hmapjax.bop.types`; this module is the one to
 import.
 """
 
@@ -22,7 +22,7 @@ from typing import Any, NoReturn
 import cv2
 import numpy as np
 
-from hmapjax.data.bop_types import (
+from hmapjax.bop.types import (
     CORNER_BITS,
     RESULTS_HEADER,
     BOPFormatError,
@@ -42,7 +42,7 @@ from hmapjax.data.bop_types import (
     rgb_path,
     scene_path,
 )
-from hmapjax.data.bop_write import (
+from hmapjax.bop.write import (
     atomic_write,
     write_camera,
     write_depth,
@@ -61,16 +61,17 @@ from hmapjax.data.bop_write import (
 )
 
 __all__ = [
-    "BOPFormatError", "CORNER_BITS", "RESULTS_HEADER", "Camera", "GTInfo", "GTInstance", "Model",
-    "ModelInfo", "ResultRow", "Scene", "SceneImage", "TestTarget", "depth_path", "mask_path",
-    "model_diameter", "model_path", "rgb_path", "scene_path", "list_scenes", "load_camera",
-    "load_depth", "load_image", "load_mask", "load_models", "load_models_info", "load_scene",
-    "load_test_targets", "read_json", "read_results_csv", "find_rgb", "camera_problems",
-    "gt_problems", "model_info_problems", "scene_image_problems", "size_message",
-    "atomic_write", "write_camera",
-    "write_depth", "write_image", "write_json", "write_mask", "write_model", "write_models",
-    "write_models_info", "write_results_csv", "write_scene", "write_scene_camera",
-    "write_scene_gt", "write_scene_gt_info", "write_test_targets",
+    "BOPFormatError", "CORNER_BITS", "Camera", "FLAT_TOL", "GTInfo", "GTInstance", "Model",
+    "ModelInfo", "RESULTS_HEADER", "ResultRow", "Scene", "SceneImage", "TestTarget",
+    "VAL_CARVE_EVERY", "atomic_write", "camera_problems", "carved_val", "depth_path",
+    "find_rgb", "gt_problems", "iter_instances", "list_scenes", "load_camera", "load_depth",
+    "load_image", "load_mask", "load_models", "load_models_info", "load_scene", "load_split",
+    "load_test_targets", "mask_path", "model_diameter", "model_info_problems", "model_path",
+    "read_json", "read_results_csv", "rgb_path", "scene_image_problems", "scene_path",
+    "size_message", "split_note", "write_camera", "write_depth", "write_image", "write_json",
+    "write_mask", "write_model", "write_models", "write_models_info", "write_results_csv",
+    "write_scene", "write_scene_camera", "write_scene_gt", "write_scene_gt_info",
+    "write_test_targets",
 ]
 
 
