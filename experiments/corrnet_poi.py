@@ -38,15 +38,17 @@ KEY = 10**6 + 11  # held out: no training step or evaluation uses it
 def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, scaled_outliers=False,
         log=print):
     import jax
+    import ml_collections
     from flax import nnx
 
+    from hmapjax import runs
     from hmapjax.data.correspondences import TAU_PX, WRONG_PEAK_PX, corrnet_correspondences
     from hmapjax.pipeline.baselines import ransac_pnp
     from hmapjax.train.corrnet_task import SET_KEYS, CorrNetTask, corner_scores, eval_poses
-    from hmapjax.train.loop import restore_model
+    from hmapjax.train.loop import resolve_config
 
-    config = _read_config(corrnet_dir)
-    model, step = restore_model(corrnet_dir, config=config)  # config.json read once
+    model, step, raw = runs.restore_params(corrnet_dir, task="corrnet")
+    config = resolve_config(ml_collections.ConfigDict(raw))
     task = CorrNetTask(config)
     c = config.corrnet
     fixed = tuple(c.get("wrong_peak_px", WRONG_PEAK_PX))  # the same for every R
@@ -70,17 +72,6 @@ def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, scaled_outliers=Fal
     write(rows, Path(out), f"{corrnet_dir} @ step {step}", pools=pools,
           wrong_peak_px=f"(R + {TAU_PX:g}, 6 R) px, scaled with R" if scaled_outliers else fixed)
     return rows
-
-
-def _read_config(workdir):
-    import json
-
-    import ml_collections
-
-    from hmapjax.train.loop import resolve_config
-
-    raw = json.loads((Path(workdir) / "config.json").read_text())
-    return resolve_config(ml_collections.ConfigDict(raw))
 
 
 def write(rows, out: Path, source: str, pools=None, wrong_peak_px=None):

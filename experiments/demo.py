@@ -59,7 +59,9 @@ def _config(spec, overrides):
 
 
 def _finished(workdir: Path, steps: int) -> bool:
-    return (workdir / "checkpoints" / str(steps)).is_dir()
+    from hmapjax import runs
+
+    return runs.latest_step(workdir) == steps
 
 
 CORRNET_DEMO = ["--config.steps=800", "--config.corrnet.warmup_steps=400",
@@ -85,12 +87,9 @@ def _train(spec, overrides, workdir: Path, log, quick=False):
 
 def _last_eval(workdir: Path) -> dict:
     """The last evaluation a train workdir logged ({} if none)."""
-    import json
+    from hmapjax import runs
 
-    log_path = workdir / "log.jsonl"
-    evals = [json.loads(x)["eval"] for x in log_path.read_text().splitlines()
-             if '"eval"' in x] if log_path.exists() else []
-    return evals[-1] if evals else {}
+    return runs.last_eval(workdir)
 
 
 def stage_table(out: Path, stage1: Path) -> str:

@@ -73,10 +73,9 @@ def run(stage1, data, out, steps=600, names=DEFAULT_NAMES, train_cache=None, log
 
 
 def _last_eval(workdir):
-    import json
+    from hmapjax import runs
 
-    lines = [json.loads(x) for x in (Path(workdir) / "log.jsonl").read_text().splitlines()]
-    return [x["eval"] for x in lines if "eval" in x][-1]
+    return runs.last_eval(workdir)
 
 
 def write(rows, out: Path, dataset: str):

@@ -7,13 +7,14 @@ panel per group of eval metrics (peak errors in px; accuracies in [0, 1]).
 """
 
 import argparse
-import json
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+from hmapjax import runs  # noqa: E402
 
 
 def main(argv=None):
@@ -22,9 +23,11 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wd = Path(args.workdir)
-    lines = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines() if x.strip()]
-    train = [x for x in lines if "loss" in x]
-    evals = [x for x in lines if "eval" in x]
+    records = runs.read_log(wd)
+    train = [{"step": r.step, **r.scalars} for r in records
+             if isinstance(r, runs.TrainRecord) and r.scalars.get("loss") is not None]
+    evals = [{"step": r.step, "eval": r.metrics} for r in records
+             if isinstance(r, runs.EvalRecord)]
     keys = sorted({k for x in evals for k in x["eval"]})
     px = [k for k in keys if k.endswith("_px")]
     acc = [k for k in keys if k not in px]

@@ -70,13 +70,15 @@ def last_eval(workdir: Path) -> dict:
 
 
 def table(out: Path, objects) -> str:
+    from hmapjax import runs
+
     lines = ["| object | targets | windows | " + " | ".join(m[1] for m in METRICS) + " |",
              "|---|---|---|" + "---|" * len(METRICS)]
     names = {6: "can (continuous)", 8: "eggbox (discrete)"}
     for obj in objects:
         for mode in MODES:
             wd = out / f"obj_{obj:06d}" / mode
-            if not (wd / "log.jsonl").exists():
+            if not runs.read_log(wd):
                 continue
             ev = last_eval(wd)
             cells = [fmt.format(ev[k]) if k in ev else "-" for k, _, fmt in METRICS]

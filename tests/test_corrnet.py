@@ -323,7 +323,7 @@ def test_geometric_gradient_finite_on_degenerate_pools(small_batch):
     def loss(p):
         feats = cn.batch_features(batch, SMALL)
         logits, _ = cn.apply(gd, nnx.merge_state(p, rest), feats, batch["valid"], True)
-        return cn.corrnet_loss(logits, batch, 100, warmup_steps=0)[0]
+        return cn.corrnet_loss(logits, batch, 100, 1.0, 0.15, 0)[0]
 
     def geo_paper(w):  # eq. 7 read literally: hypotheses, predicted inliers
         return cn.geometric_loss(w, d["uv"], d["xyz"], d["valid"], d["inlier"], d["uv_true"],

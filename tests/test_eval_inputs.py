@@ -6,7 +6,7 @@ import json
 import pytest
 
 from hmapjax import cli
-from hmapjax.pipeline.estimator import find_stages
+from hmapjax.runs import find_stages
 
 
 def _workdir(path, config):

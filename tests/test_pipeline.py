@@ -355,3 +355,55 @@ def test_bop_results_rescored_from_the_files_match_results_csv(demo_run, lmo_tin
         p = ev.objects[2].poses[m]
         assert p["ok"].all() and (p["proj2d_px"] < 5.0).all(), m
         assert np.median(p["proj2d_px"]) < 1.0, m
+
+
+def test_restore_params_equals_the_whole_train_state_restore(demo_run, tmp_path):
+    """runs.restore_params (the net from the models' from_config, the parameters alone)
+    against train.restore_model (the whole TrainState with its optimiser): the same
+    variables, bit for bit, for every stage; a CorrNet run from before the pool and ranking
+    keys (config.json without them) still loads, with the values it was trained with."""
+    import jax
+    from flax import nnx
+
+    from hmapjax import runs
+    from hmapjax.pipeline import hypotheses
+    from hmapjax.train import restore_model
+
+    out, _ = demo_run
+
+    def leaves(model):
+        return [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+            x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(nnx.state(model))]
+
+    for wd, task in ((out / "stage1" / "obj_000002", "heatmap"), (out / "grouping", "grouping"),
+                     (out / "corrnet" / "obj_000002", "corrnet")):
+        model, step, cfg = runs.restore_params(wd, task=task)
+        full, full_step = restore_model(wd)
+        assert step == full_step == runs.latest_step(wd) and cfg == runs.read_config(wd)
+        a, b = leaves(model), leaves(full)
+        assert len(a) == len(b) > 0
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), wd
+    old = tmp_path / "corrnet_old"
+    shutil.copytree(out / "corrnet" / "obj_000002", old)
+    cfg = json.loads((old / "config.json").read_text())
+    assert cfg["corrnet"].pop("pool") == hypotheses.PoolSpec().as_dict()  # recorded
+    cfg["corrnet"]["top_per_channel"] = False
+    (old / "config.json").write_text(json.dumps(cfg))
+    assert runs.restore_params(old, task="corrnet").model.config.top_per_channel is False
+    cfg["corrnet"].pop("top_per_channel")  # from before the key: the ranking it had then
+    (old / "config.json").write_text(json.dumps(cfg))
+    model, _, _ = runs.restore_params(old, task="corrnet")
+    assert model.config.top_per_channel is True
+    assert hypotheses.PoolSpec.of_run(cfg["corrnet"]) == hypotheses.PoolSpec()
+
+
+def test_the_estimator_refuses_a_pool_its_corrnets_were_not_trained_on(demo_run):
+    from hmapjax.pipeline.backend import BackendConfig
+    from hmapjax.pipeline.estimator import Estimator
+
+    out, _ = demo_run
+    est = Estimator.from_run(out)
+    assert est.config.pool == BackendConfig().pool  # the runs' recorded pool, the default
+    with pytest.raises(ValueError, match=r"corrnet(_nocc)?/obj_000002: a CorrNet trained on "
+                                         r"pools of R = 10 px, N_ch = 60"):
+        Estimator.from_run(out, config=BackendConfig(n_per_channel=30))

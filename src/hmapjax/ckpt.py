@@ -39,7 +39,11 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-__all__ = ["Checkpoints", "CheckpointError", "DamagedCheckpointWarning", "abstract_like"]
+__all__ = ["Checkpoints", "CheckpointError", "DamagedCheckpointWarning", "abstract_like",
+           "saved_steps"]
+
+ITEM = "default"
+"""The folder of a step that holds the saved pytree (orbax's name for a manager's one item)."""
 
 RESTORE_ERRORS = (ValueError, OSError, KeyError, TypeError, EOFError)
 """What a damaged step raises from orbax's restore (JSONDecodeError is a ValueError, so are
@@ -118,6 +122,16 @@ def abstract_like(tree, sharding=None):
                                     else getattr(x, "sharding", None))
 
     return jax.tree.map(one, tree)
+
+
+def saved_steps(directory) -> list[int]:
+    """The steps saved in `directory` (sorted), read from the folder names alone, without
+    opening orbax: a step folder is named by its step; a save cut short is still a
+    `<step>.orbax-checkpoint-tmp-*` folder, which is not counted. [] when there is none."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit())
 
 
 class Checkpoints:
@@ -203,15 +217,23 @@ class Checkpoints:
             raise RuntimeError(f"orbax did not save step {step} in {self.directory} "
                                f"(existing steps {self.all_steps()})")
 
-    def restore(self, step: int, target):
+    def restore(self, step: int, target, *, partial: bool = False):
         """Checkpoint `step` restored into the structure, shapes, dtypes and shardings of
-        `target` (a pytree of arrays or ShapeDtypeStructs, see `abstract_like`)."""
+        `target` (a pytree of arrays or ShapeDtypeStructs, see `abstract_like`). partial:
+        `target` is a dict naming some of the saved top-level entries (the parameters of a
+        train state without its optimiser state, say): only those are read."""
         if step not in self._mngr.all_steps():
             raise FileNotFoundError(f"no checkpoint step {step} in {self.directory} "
                                     f"(have {self.all_steps()})")
-        return self._mngr.restore(int(step), args=ocp.args.StandardRestore(abstract_like(target)))
+        target = abstract_like(target)
+        if not partial:
+            return self._mngr.restore(int(step), args=ocp.args.StandardRestore(target))
+        with ocp.PyTreeCheckpointer() as reader:
+            return reader.restore(self.directory / str(step) / ITEM, args=ocp.args.PyTreeRestore(
+                item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                partial_restore=True))
 
-    def restore_newest_valid(self, target, steps):
+    def restore_newest_valid(self, target, steps, *, partial: bool = False):
         """(step, state) of the first of `steps` (in the order given: newest or best first)
         whose checkpoint restores into `target`; every step skipped before it is warned
         about (DamagedCheckpointWarning: the step, the damaged file, the error). (None, None)
@@ -219,7 +241,7 @@ class Checkpoints:
         failures = []
         for step in steps:
             try:
-                state = self.restore(step, target)
+                state = self.restore(step, target, partial=partial)
             except RESTORE_ERRORS as e:
                 failures.append((step, self._why(step, e)))
                 continue
@@ -241,13 +263,13 @@ class Checkpoints:
                  else f"no damaged file found in {self.directory / str(step)}")
         return f"{where}: {_short(e)}"
 
-    def restore_latest(self, target):
+    def restore_latest(self, target, *, partial: bool = False):
         """(step, state) of the newest checkpoint that restores (older ones are tried when
         newer ones are damaged, see restore_newest_valid), or (None, None) when there is
-        none."""
-        return self.restore_newest_valid(target, self.all_steps()[::-1])
+        none. partial: see `restore`."""
+        return self.restore_newest_valid(target, self.all_steps()[::-1], partial=partial)
 
-    def restore_best(self, target):
+    def restore_best(self, target, *, partial: bool = False):
         """(step, state) of the best checkpoint that restores (the best first, then the
         other ranked steps by rank, then the unranked ones newest first), or (None, None)
         when there is none."""
@@ -265,7 +287,7 @@ class Checkpoints:
                 order.remove(best)
                 order.insert(0, best)
             steps = order + [s for s in steps if s not in order]
-        return self.restore_newest_valid(target, steps)
+        return self.restore_newest_valid(target, steps, partial=partial)
 
     def set_aside(self, steps) -> list[Path]:
         """Move the folders of `steps` (damaged ones) out of the directory, to

@@ -109,7 +109,7 @@ def _cmd_eval(args):
     """Every method a run can do on a BOP split (pipeline/harness.py, pipeline/report.py)."""
     from hmapjax.pipeline import harness, report
     from hmapjax.pipeline.backend import methods_for
-    from hmapjax.pipeline.estimator import find_stages
+    from hmapjax.runs import find_stages
 
     found = find_stages(args.run)
     missing = [k for k in ("grouping", "corrnet", "corrnet_nocc") if k not in found]

@@ -11,6 +11,9 @@ window; every report states the effective values (describe).
 - SIGMA_PX: std of the Gaussian corner targets (sec. 3.2; data/heatmaps.py has why 4 px).
 - POOL_RADIUS_PX: R, the hypothesis pool's disc around a selected peak (sec. 3.6, fig. 7:
   accuracy saturates near 10 px; pipeline/hypotheses.py).
+- POOL_PER_CHANNEL: N_ch, the pool's samples per corner (fig. 7: 60 to 80 or more barely
+  changes accuracy); not a length, but it travels with R (hypotheses.PoolSpec) and the
+  CorrNet training sets (data.correspondences) default to it too.
 - FPS_RADIUS_PX: a projection selection within this of the GT corner is right (the FPS
   count, sec. 4.4; metrics.false_projection_selections).
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 REFERENCE_SIZE = 128
 SIGMA_PX = 4.0
 POOL_RADIUS_PX = 10.0
+POOL_PER_CHANNEL = 60
 FPS_RADIUS_PX = 10.0
 
 

@@ -16,7 +16,7 @@ from hmapjax.data.windows import WINDOW_SIZE
 from hmapjax.geometry.box import box_corners
 from hmapjax.geometry.camera import crop_intrinsics, project, transform
 from hmapjax.geometry.so3 import sample_view_sphere
-from hmapjax.scales import POOL_RADIUS_PX, SIGMA_PX
+from hmapjax.scales import POOL_PER_CHANNEL, POOL_RADIUS_PX, SIGMA_PX
 from hmapjax.synth.presets import LINEMOD_DISTANCE, LINEMOD_K
 
 
@@ -183,7 +183,8 @@ def _corrnet_set(key, batch, corners, K, distance, window_scale, radius, n_per_c
 
 def corrnet_correspondences(key, batch, mins, sizes, *, correlation=True, K=LINEMOD_K,
                             distance=LINEMOD_DISTANCE, window_size=WINDOW_SIZE,
-                            window_scale=WINDOW_SCALE, radius=POOL_RADIUS_PX, n_per_channel=60,
+                            window_scale=WINDOW_SCALE, radius=POOL_RADIUS_PX,
+                            n_per_channel=POOL_PER_CHANNEL,
                             peak_noise_px=2.0, noise_px=0.3, wrong_peak_fraction=0.1,
                             wrong_peak_px=WRONG_PEAK_PX, random_fraction=0.1,
                             tau_px=TAU_PX):

@@ -16,9 +16,11 @@ import jax
 import jax.numpy as jnp
 
 from hmapjax.geometry import crop_intrinsics
+from hmapjax.scales import REFERENCE_SIZE
 
-WINDOW_SIZE = 128
-"""Side of the object window in pixels (paper sec. 3.1: heatmaps are 128 x 128)."""
+WINDOW_SIZE = REFERENCE_SIZE
+"""Side of the object window in pixels (paper sec. 3.1: heatmaps are 128 x 128;
+scales.REFERENCE_SIZE owns the number)."""
 
 DEFAULT_SCALE = 1.5
 """Side of the square window / max(w, h) of the object's bbox. The 8 heatmap targets are

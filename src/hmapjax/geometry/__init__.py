@@ -4,6 +4,7 @@ shape; jit- and vmap-safe; dtype follows the inputs."""
 from hmapjax.geometry.box import BOX_EDGES, CORNER_BITS, NUM_CORNERS, box_corners
 from hmapjax.geometry.camera import crop_intrinsics, intrinsics, project, project_camera, transform
 from hmapjax.geometry.dlt import (
+    MIN_POINTS,
     normal_matrix,
     pose_from_projection,
     reproject,
@@ -11,7 +12,7 @@ from hmapjax.geometry.dlt import (
     weighted_dlt_with_info,
 )
 from hmapjax.geometry.linalg import smallest_eigenvector
-from hmapjax.geometry.pnp import refine_pose, solve_pnp, solve_pnp_with_info
+from hmapjax.geometry.pnp import distinct_points, refine_pose, solve_pnp, solve_pnp_with_info
 from hmapjax.geometry.so3 import (
     exp_map,
     geodesic_angle,
@@ -24,7 +25,8 @@ from hmapjax.geometry.so3 import (
 )
 
 __all__ = [
-    "BOX_EDGES", "CORNER_BITS", "NUM_CORNERS", "box_corners", "crop_intrinsics", "intrinsics",
+    "BOX_EDGES", "CORNER_BITS", "NUM_CORNERS", "MIN_POINTS", "distinct_points", "box_corners",
+    "crop_intrinsics", "intrinsics",
     "project", "project_camera", "transform", "normal_matrix", "pose_from_projection",
     "reproject",
     "weighted_dlt", "weighted_dlt_with_info", "smallest_eigenvector", "refine_pose",

@@ -21,7 +21,10 @@ from hmapjax.geometry.so3 import nearest_rotation
 # exactly degenerate input it is at rounding level (~1e-7 in float32); non-degenerate
 # corner sets on a view sphere measure 1e-3 to 1e-2.
 GAP_TOL = 1e-5
-MIN_EFFECTIVE_POINTS = 6.0
+MIN_POINTS = 6
+"""The fewest correspondences a DLT solves from: P has 11 degrees of freedom, each point gives
+two equations. Owned here; PnP's `valid` (pnp.solve_pnp_with_info) and the baselines read it."""
+MIN_EFFECTIVE_POINTS = float(MIN_POINTS)
 
 
 def _tiny(x):
@@ -85,7 +88,7 @@ def weighted_dlt_with_info(uv, xyz, w, method="inverse"):
     norm, its sign chosen so that the weighted 3-D centroid has positive depth, and an info
     dict: `residual` and `gap` (the smallest and second smallest eigenvalue of the
     normalised M, divided by its trace), `n_effective` ((sum w)^2 / sum w^2, Kish),
-    `valid` (n_effective >= 6, gap > GAP_TOL, all finite). Outputs are finite for any
+    `valid` (n_effective >= MIN_POINTS, gap > GAP_TOL, all finite). Outputs are finite for any
     finite input, degenerate or not; `valid` says whether to trust them. method: how the
     12 x 12 eigenproblem is solved, 'inverse' (default, fastest), 'eigh' or 'svd' (LAPACK);
     same result, and all have the guarded gradient of linalg.smallest_eigenvector.

@@ -10,9 +10,10 @@ N axis: on XLA:CPU that ran 3x faster than stacking the (2N x 6) Jacobian and co
 it with einsum (B=1024, N=480: 7.5 ms against 24 ms for the normal equations).
 """
 
+import jax
 import jax.numpy as jnp
 
-from hmapjax.geometry.dlt import pose_from_projection, weighted_dlt_with_info
+from hmapjax.geometry.dlt import MIN_POINTS, pose_from_projection, weighted_dlt_with_info
 from hmapjax.geometry.linalg import cholesky_solve, fused_sums, matmul
 from hmapjax.geometry.so3 import exp_map
 
@@ -121,14 +122,29 @@ end hundreds of px off (median RMS 400 px against 4.4 px for the others; the oth
 percentile 43 px against a spread of ~40 px); with 7 or 8 corners, 0.1% and 0%."""
 
 
+def distinct_points(xyz, mask, rel_tol=1e-6):
+    """Number of distinct 3-D points among xyz (...,N,3) where mask (...,N): sort a generic
+    1-D projection of the points and count its jumps (static shapes, O(N log N)). The DLT
+    needs MIN_POINTS distinct points; a pool with correlation constraints repeats each box
+    corner N_ch times, so with three channels rejected the effective-count test alone would
+    pass 5 corners (underdetermined, made full rank only by noise)."""
+    key = xyz[..., 0] + 0.7548776662 * xyz[..., 1] + 0.5698402910 * xyz[..., 2]
+    scale = jax.lax.stop_gradient(jnp.max(jnp.where(mask, jnp.abs(key), 0.0), axis=-1))
+    k = jnp.sort(jnp.where(mask, jax.lax.stop_gradient(key), jnp.inf), axis=-1)
+    tol = rel_tol * jnp.maximum(scale, 1.0)
+    jumps = (k[..., 1:] - k[..., :-1] > tol[..., None]) & jnp.isfinite(k[..., 1:])
+    return jnp.where(jnp.any(mask, axis=-1), 1 + jnp.sum(jumps, axis=-1), 0)
+
+
 def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="inverse"):
     """Weighted PnP with known intrinsics.
 
     uv (...,N,2) pixels, xyz (...,N,3), w (...,N) >= 0, K (...,3,3) -> R (...,3,3),
     t (...,3), info: the DLT's info (see weighted_dlt_with_info) plus `rmse`, the weighted
     RMS reprojection error in pixels after refinement. Outputs are finite for finite input;
-    `info["valid"]` is False for degenerate input (all weights zero, fewer than 6 effective
-    points, coplanar points), for a pose that leaves the points' weighted centroid
+    `info["valid"]` is False for degenerate input (all weights zero, fewer than MIN_POINTS
+    effective points or MIN_POINTS distinct weighted 3-D points (`distinct` in info),
+    coplanar points), for a pose that leaves the points' weighted centroid
     behind the camera, and for a fit whose RMS error exceeds MAX_RMSE_SPREAD times the 2-D
     points' spread (`spread` in info), where R, t are not to be trusted. The DLT's sign is
     fixed by that centroid (pose_from_projection's cheirality rule), not by det(A).
@@ -152,8 +168,10 @@ def solve_pnp_with_info(uv, xyz, w, K, refine_steps=REFINE_STEPS, method="invers
     c2 = jnp.sum(wn[..., None] * uv, axis=-2, keepdims=True)
     spread = jnp.sqrt(jnp.sum(wn * jnp.sum((uv - c2) ** 2, axis=-1), axis=-1))
     fitted = rmse <= MAX_RMSE_SPREAD * spread
-    info = {**info, "rmse": rmse, "spread": spread,
-            "valid": info["valid"] & jnp.isfinite(cost) & in_front & fitted}
+    distinct = distinct_points(xyz, w > 0)
+    info = {**info, "rmse": rmse, "spread": spread, "distinct": distinct,
+            "valid": info["valid"] & jnp.isfinite(cost) & in_front & fitted
+            & (distinct >= MIN_POINTS)}
     return R, t, info
 
 

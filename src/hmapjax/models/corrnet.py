@@ -64,27 +64,36 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from hmapjax.geometry import NUM_CORNERS, solve_pnp_with_info, transform, weighted_dlt_with_info
+from hmapjax.geometry import (
+    MIN_POINTS,
+    NUM_CORNERS,
+    distinct_points,
+    solve_pnp_with_info,
+    transform,
+    weighted_dlt_with_info,
+)
 from hmapjax.geometry.pnp import REFINE_STEPS
+from hmapjax.scales import REFERENCE_SIZE
 
 
 @dataclass(frozen=True)
 class CorrNetConfig:
     """CorrNet hyperparameters. Shapes: channels, blocks, use_confidence (separate
-    compiles); the loss weights and warm-up are defaults for corrnet_loss, which also
-    takes them as traced arrays (a sweep inside one program)."""
+    compiles). alpha, beta, warmup_steps: the loss's, set here only (the CorrNet task's
+    config defaults read them; corrnet_loss takes them as arguments, traced arrays too, so
+    a sweep varies them inside one program)."""
 
     channels: int = 128  # CNe
     blocks: int = 12  # CNe
     use_confidence: bool = False  # 6th input: heatmap confidence (the sets only model it)
     uv_norm: str = "hartley"  # "hartley" (per sample) or "window" (by window_size)
-    window_size: int = 128  # for uv_norm="window"
+    window_size: int = REFERENCE_SIZE  # for uv_norm="window"
     cn_eps: float = 1e-3  # context norm, CNe
     bn_momentum: float = 0.99  # TF's batch-norm decay, as CNe trained with
     bn_eps: float = 1e-3  # TF's default epsilon
     alpha: float = 1.0  # eq. 8, sec. 3.4
     beta: float = 0.15  # eq. 8, sec. 3.4
-    warmup_steps: int = 20_000  # CNe's loss_essential_init_iter: classification first
+    warmup_steps: int = 2000  # classification first (CNe: 20,000 of its 500k steps)
     geo_mode: str = "true"  # "true" (default, see module docstring) or "paper"
     geo_clip_px: float = 100.0  # per-point reprojection error cap in L_geo (px)
     top_fraction: float = 0.25  # corrnet_pose: share of valid points kept, by weight
@@ -119,6 +128,22 @@ _CONFIGS = {
     # CPU tests and smoke runs: 2 blocks of 32 channels, geometric term after 10 steps.
     "small": CorrNetConfig(channels=32, blocks=2, warmup_steps=10),
 }
+
+
+LEGACY_DEFAULTS = {"channel_offsets": False, "channel_check": False, "top_per_channel": True}
+"""What a CorrNet run written before these keys of config.corrnet existed was trained with
+(the CNe inputs without channel offsets, no channel check, per-channel ranking). A run's
+config.json that lacks a key is read with this value, not today's config default."""
+
+
+def from_config(cc) -> CorrNetConfig:
+    """The CorrNetConfig of a CorrNet run config's `corrnet` section: the named net
+    (corrnet.model), its loss weights and warm-up, and the inputs / ranking keys (read with
+    LEGACY_DEFAULTS when a run predates them). Training and restoring both call it."""
+    return corrnet_config(
+        cc["model"], warmup_steps=cc["warmup_steps"], alpha=cc["alpha"], beta=cc["beta"],
+        top_fraction=cc["top_fraction"],
+        **{k: cc.get(k, v) for k, v in LEGACY_DEFAULTS.items()})
 
 
 def corrnet_config(name: str, **overrides) -> CorrNetConfig:
@@ -337,20 +362,6 @@ def _reprojection_error(P, xyz, target, clip_px):
     return jnp.where(front, jnp.minimum(err, clip_px), clip_px)
 
 
-def distinct_points(xyz, mask, rel_tol=1e-6):
-    """Number of distinct 3-D points among xyz (...,N,3) where mask (...,N): sort a generic
-    1-D projection of the points and count its jumps (static shapes, O(N log N)). The DLT
-    needs 6 distinct points; a CC pool repeats each corner N_ch times, so with three
-    channels rejected the effective-count test alone would pass 5 corners (underdetermined,
-    made full rank only by noise)."""
-    key = xyz[..., 0] + 0.7548776662 * xyz[..., 1] + 0.5698402910 * xyz[..., 2]
-    scale = jax.lax.stop_gradient(jnp.max(jnp.where(mask, jnp.abs(key), 0.0), axis=-1))
-    k = jnp.sort(jnp.where(mask, jax.lax.stop_gradient(key), jnp.inf), axis=-1)
-    tol = rel_tol * jnp.maximum(scale, 1.0)
-    jumps = (k[..., 1:] - k[..., :-1] > tol[..., None]) & jnp.isfinite(k[..., 1:])
-    return jnp.where(jnp.any(mask, axis=-1), 1 + jnp.sum(jumps, axis=-1), 0)
-
-
 def geometric_loss(weights, uv, xyz, valid, inlier, uv_true, clip_px=100.0, mode="true"):
     """Eq. 7 per sample -> (loss (...,), ok (...,) bool). weights (...,N) >= 0 (the
     network's), uv (...,N,2) hypotheses, xyz (...,N,3), valid / inlier (...,N) bool,
@@ -370,11 +381,11 @@ def geometric_loss(weights, uv, xyz, valid, inlier, uv_true, clip_px=100.0, mode
     err = _reprojection_error(P, xyz, target, clip_px)
     n = jnp.sum(sel, axis=-1)
     loss = jnp.sum(jnp.where(sel, err, 0.0), -1) / jnp.maximum(n, 1).astype(err.dtype)
-    ok = info["valid"] & (n > 0) & (distinct_points(xyz, w > 0) >= 6)
+    ok = info["valid"] & (n > 0) & (distinct_points(xyz, w > 0) >= MIN_POINTS)
     return jnp.where(ok, loss, 0.0), ok
 
 
-def corrnet_loss(logits, batch, step, alpha=1.0, beta=0.15, warmup_steps=0, clip_px=100.0,
+def corrnet_loss(logits, batch, step, alpha, beta, warmup_steps, clip_px=100.0,
                  mode="true", channel_logits=None, check_weight=1.0):
     """The hybrid loss (eq. 8), averaged over the batch -> (loss, metrics dict).
 
@@ -410,7 +421,7 @@ def corrnet_loss(logits, batch, step, alpha=1.0, beta=0.15, warmup_steps=0, clip
     return loss, {"loss": loss, **metrics}
 
 
-def top_weight_mask(weights, valid, top_fraction, min_points=6, channels=None):
+def top_weight_mask(weights, valid, top_fraction, min_points=MIN_POINTS, channels=None):
     """The "higher confidence" selection (sec. 3.3): valid points with positive weight among
     the ceil(top_fraction * n_valid) largest (ties kept). weights, valid (...,N) -> (...,N)
     bool. Static shapes: a threshold, not a gather.
@@ -451,7 +462,7 @@ def corrnet_pose(weights, uv, xyz, valid, K, top_fraction=CorrNetConfig.top_frac
                           channels=NUM_CORNERS if per_channel else None)
     w = jnp.where(sel, weights, 0.0)
     R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
-    ok = info["valid"] & (distinct_points(xyz, sel) >= 6)
+    ok = info["valid"]  # includes MIN_POINTS distinct weighted 3-D points
     R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=R.dtype))
     t = jnp.where(jnp.isfinite(t), t, 0.0)
     return R, t, ok

@@ -83,6 +83,7 @@ from flax import nnx
 
 from hmapjax.data.heatmaps import PEAK_THRESHOLD, find_peaks, global_max
 from hmapjax.geometry.box import NUM_CORNERS
+from hmapjax.scales import REFERENCE_SIZE
 
 SHORTCUT_EPS = 1e-3
 """Floor inside the shortcut's log (eq. 2): l = log(max(X, 0) + eps). 1e-3 puts empty cells
@@ -125,7 +126,7 @@ class GroupingConfig:
     dropout: bool
     dropout_rate: float = 0.5
     shortcut: bool = True
-    heatmap_size: int = 128
+    heatmap_size: int = REFERENCE_SIZE
     grid_size: int = 32
     softmax: str = "channel"
     learn_stn: bool = False
@@ -149,6 +150,15 @@ def _check_sizes(S, w):
     if w < 1 or S < w or S % w != 0:
         raise ValueError(f"grid_size {w} must divide heatmap_size {S} (the resampling is an "
                          f"exact {S}/{w} average pool at identity)")
+
+
+def from_config(gc) -> GroupingConfig:
+    """The GroupingConfig of a grouping run config's `grouping` section (ValueError naming
+    the field on a bad name or value); training and restoring both call it."""
+    return parse_pg_name(
+        gc["name"], heatmap_size=int(gc["heatmap_size"]), grid_size=int(gc["grid_size"]),
+        softmax=gc["softmax"], learn_stn=bool(gc["learn_stn"]),
+        dropout_rate=float(gc["dropout_rate"]))
 
 
 def parse_pg_name(name: str, **overrides) -> GroupingConfig:

@@ -77,6 +77,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from hmapjax.geometry.box import NUM_CORNERS
+from hmapjax.scales import REFERENCE_SIZE
 
 GROUP_CHANNELS = 16
 """Channels per GroupNorm group (narrower layers use one group)."""
@@ -120,7 +121,7 @@ class HourglassConfig:
     """
 
     patch_size: int = 32
-    heatmap_size: int = 128
+    heatmap_size: int = REFERENCE_SIZE
     channels: int = NUM_CORNERS
     encoder_widths: tuple[int, ...] = (64, 128, 256)
     convs_per_stage: int = 2
@@ -227,6 +228,19 @@ _CONFIGS = {
         canvas=96,
     ),
 }
+
+
+def from_config(hc) -> HourglassConfig:
+    """The HourglassConfig of a stage-1 run config's `heatmap` section: the named one
+    (heatmap.model) with heatmap.arch's fields replaced (tuples from JSON lists). The one
+    place a run's config becomes a stage-1 net (training and restoring both call it)."""
+    over = {k: tuple(v) if isinstance(v, list | tuple) else v
+            for k, v in dict(hc.get("arch", {}) or {}).items()}
+    base = hourglass_config(hc["model"])
+    unknown = sorted(set(over) - {f.name for f in dataclasses.fields(base)})
+    if unknown:
+        raise ValueError(f"config.heatmap.arch: unknown HourglassConfig fields {unknown}")
+    return dataclasses.replace(base, **over)
 
 
 def hourglass_config(name: str) -> HourglassConfig:

@@ -98,6 +98,12 @@ class BackendConfig:
     pg_snap_cells: float = grouping_lib.SNAP_CELLS
     pg_unsnapped: str = "max"
 
+    @property
+    def pool(self) -> hypotheses.PoolSpec:
+        """The hypothesis pool these settings draw (what a CorrNet run must have been
+        trained on: pipeline.estimator checks it)."""
+        return hypotheses.PoolSpec(self.radius, self.n_per_channel, self.threshold)
+
 
 @struct.dataclass
 class Net:

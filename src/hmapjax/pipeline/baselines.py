@@ -17,8 +17,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax.geometry import solve_pnp_with_info
-from hmapjax.models.corrnet import distinct_points
+from hmapjax.geometry import MIN_POINTS, solve_pnp_with_info
 from hmapjax.pipeline.hypotheses import N_PER_CHANNEL, RADIUS_PX
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
@@ -65,7 +64,6 @@ RANSAC_REFINE_ROUNDS = 10
 valid hypotheses within RANSAC_REPROJ_PX of the current pose, repeated until that set
 stops changing, at most this many rounds (a flat-consensus plateau drains slowly: each
 round pulls the pose towards the clusters' centres)."""
-MIN_POINTS = 6
 RANSAC_DEFINITION = (
     f"RANSAC (DeepHMap's, sec. 4.3): cv2.solvePnPRansac on the hypothesis pool "
     f"({N_PER_CHANNEL} per corner within {RADIUS_PX:g} px of the grouping's peak; "
@@ -170,5 +168,5 @@ def dlt_all(uv, xyz, valid, K, refine_steps=0, method="inverse"):
     dtype = jnp.result_type(uv, xyz, K)
     w = jnp.asarray(valid, bool).astype(dtype)
     R, t, info = solve_pnp_with_info(uv, xyz, w, K, refine_steps, method)
-    ok = info["valid"] & (distinct_points(xyz, jnp.asarray(valid, bool)) >= MIN_POINTS)
+    ok = info["valid"]  # includes MIN_POINTS distinct 3-D points
     return R, t, ok

@@ -27,20 +27,18 @@ heatmaps have the strongest per-channel peaks.
 
 from __future__ import annotations
 
-import json
-import re
 import time
-import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax import bop
+from hmapjax import bop, runs
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.pipeline import backend as be
+from hmapjax.pipeline import hypotheses
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import REFERENCE_SIZE, describe
 
@@ -98,12 +96,12 @@ class Estimator:
         of them (one per object box). models_info: {obj_id: ModelInfo} of the data to run
         on (default: the models of each stage-1 run's own dataset)."""
         if not isinstance(stage1, dict):
-            cfg = _read_config(stage1)
+            cfg = runs.read_config(stage1)
             stage1 = {int(cfg["heatmap"]["obj_id"]): stage1}
         s1, sources = {}, {}
         info = dict(models_info or {})
         for obj_id, wd in stage1.items():
-            model, step, cfg = _restore(wd, "heatmap")
+            model, step, cfg = runs.restore_params(wd, task="heatmap")
             hc = cfg["heatmap"]
             s1[int(obj_id)] = Stage1(be.Net.of(model, model.config), int(hc["eval_patches"]),
                                      hc["eval_mode"], str(wd), step, _sigma_at_128(hc, model),
@@ -114,15 +112,17 @@ class Estimator:
                 info.update(bop.load_models_info(root / "models" / "models_info.json"))
         pg = None
         if grouping is not None:
-            model, step, _ = _restore(grouping, "grouping")
+            model, step, _ = runs.restore_params(grouping, task="grouping")
             pg = be.Net.of(model, model.config)
             sources["grouping"] = f"{grouping} @ step {step}"
         per_obj, boxes = {"corrnet": {}, "corrnet_nocc": {}}, {"corrnet": [], "corrnet_nocc": []}
+        pools = {}
         for name, wds in (("corrnet", corrnet), ("corrnet_nocc", corrnet_nocc)):
             for wd in [] if wds is None else [wds] if isinstance(wds, str | Path) else wds:
-                model, step, cfg = _restore(wd, "corrnet")
+                model, step, cfg = runs.restore_params(wd, task="corrnet")
                 box = _box(cfg["corrnet"]["mins"], cfg["corrnet"]["sizes"])
                 boxes[name].append((str(wd), box))
+                pools[str(wd)] = hypotheses.PoolSpec.of_run(cfg["corrnet"])
                 net = be.Net.of(model, model.config)
                 obj = int(cfg["corrnet"].get("obj_id", 0) or 0)
                 if obj and obj in info and not _same_box(box, _box(info[obj].mins,
@@ -139,13 +139,13 @@ class Estimator:
                 sources[f"{name}/obj_{obj:06d}" if obj else name] = (
                     f"{wd} @ step {step}, objects {served or 'none'}")
         return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
-                   config or be.BackendConfig(), sources, boxes)
+                   _pool_config(config, pools), sources, boxes)
 
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
         """Every stage found in a run folder (module docstring for the layout). Raises
         FileNotFoundError when it holds no stage-1 run at all."""
-        found = find_stages(run_dir)
+        found = runs.find_stages(run_dir)
         if not found["stage1"]:
             raise FileNotFoundError(
                 f"{run_dir}: no stage-1 run (a stage1/obj_XXXXXX/ train workdir of task "
@@ -325,74 +325,29 @@ def _sigma_at_128(hc: dict, model) -> float | None:
     return None
 
 
-def _read_config(workdir) -> dict:
-    path = Path(workdir) / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist: not a train workdir")
-    return json.loads(path.read_text())
-
-
-def _restore(workdir, task: str):
-    """(model, step, config dict) of a train workdir's latest checkpoint, checking its
-    task. Checkpoints hold train states, which only train/ can rebuild, hence the import
-    here, at the one place pipeline/ reads a run."""
-    from hmapjax.train.loop import restore_model
-
-    cfg = _read_config(workdir)
-    if cfg.get("task") != task:
-        raise ValueError(f"{workdir}: a run of task {cfg.get('task')!r}, expected {task!r}")
-    model, step = restore_model(workdir)
-    return model, int(step), cfg
-
-
-def find_stages(run_dir) -> dict:
-    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': [workdir, ...],
-    'corrnet_nocc': [...]} (one CorrNet per object box) of the train workdirs (holding
-    config.json and checkpoints/) one or two levels under run_dir, classified by task
-    (corrnet by corrnet.correlation). A folder named obj_XXXXXX whose config is another
-    object's is a ValueError; later duplicate stage-1 / grouping runs warn and are
-    ignored (Estimator keeps the first CorrNet of each box)."""
-    root = Path(run_dir)
-    if not root.is_dir():
-        raise FileNotFoundError(f"run folder {root} does not exist")
-    found: dict = {"stage1": {}}
-    for cfg_path in sorted(list(root.glob("*/config.json")) + list(root.glob("*/*/config.json"))):
-        wd = cfg_path.parent
-        if not (wd / "checkpoints").is_dir():
-            continue
-        try:
-            cfg = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError:
-            warnings.warn(f"{cfg_path}: not valid JSON, skipped", stacklevel=2)
-            continue
-        task = cfg.get("task")
-        if task == "heatmap":
-            obj = int(cfg["heatmap"]["obj_id"])
-            named = re.fullmatch(r"obj_(\d+)", wd.name)
-            if named and int(named.group(1)) != obj:
-                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
-                                 f"but its config.json trains object {obj} (heatmap.obj_id); "
-                                 f"rename the folder obj_{obj:06d} or fix the config")
-            if obj in found["stage1"]:
-                warnings.warn(f"{wd}: a second stage-1 run of object {obj}, ignored",
-                              stacklevel=2)
-                continue
-            found["stage1"][obj] = wd
-            continue
-        if task == "corrnet":  # one per object box: a list
-            name = "corrnet" if cfg["corrnet"].get("correlation", True) else "corrnet_nocc"
-            obj = int(cfg["corrnet"].get("obj_id", 0) or 0)
-            named = re.fullmatch(r"obj_(\d+)", wd.name)
-            if named and int(named.group(1)) != obj:
-                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
-                                 f"but its config.json trains a CorrNet of object {obj}'s box "
-                                 f"(corrnet.obj_id); rename the folder or fix the config")
-            found.setdefault(name, []).append(wd)
-            continue
-        if task != "grouping":
-            continue
-        if "grouping" in found:
-            warnings.warn(f"{wd}: a second grouping run, ignored", stacklevel=2)
-            continue
-        found["grouping"] = wd
-    return found
+def _pool_config(config: be.BackendConfig | None, pools: dict) -> be.BackendConfig:
+    """The back-end config that draws the pool the CorrNet runs were trained on (pools:
+    {workdir: PoolSpec} as each run records it). No config given: the defaults with the
+    runs' pool. A given config whose pool differs from a run's, or runs that differ among
+    themselves (one pool is drawn for every method), is a ValueError naming them."""
+    specs = sorted(set(pools.values()), key=repr)
+    if len(specs) > 1:
+        raise ValueError("the CorrNet runs were trained on different hypothesis pools, but "
+                         "one pool serves every method: " + "; ".join(
+                             f"{wd}: {p.describe()}" for wd, p in sorted(pools.items()))
+                         + ". Load them in separate Estimators")
+    if config is None:
+        config = be.BackendConfig()
+        if specs:
+            p = specs[0]
+            config = replace(config, radius=p.radius, n_per_channel=p.n_per_channel,
+                             threshold=p.threshold)
+        return config
+    for wd, p in sorted(pools.items()):
+        if p != config.pool:
+            raise ValueError(
+                f"{wd}: a CorrNet trained on pools of {p.describe()} (its config.json, "
+                f"corrnet.pool), but the back-end config draws {config.pool.describe()}; "
+                f"set BackendConfig(radius={p.radius:g}, n_per_channel={p.n_per_channel}, "
+                f"threshold={p.threshold:g}) or retrain the CorrNet on the pool you want")
+    return config

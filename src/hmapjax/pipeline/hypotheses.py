@@ -19,6 +19,9 @@ slots, the remaining slots are masked (never repeated). Only a (2 ceil(R) + 1)^2
 around each peak is searched, so the cost does not grow with the window.
 """
 
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
 from functools import partial
 from math import ceil
 
@@ -28,14 +31,14 @@ import jax.numpy as jnp
 from hmapjax.data.heatmaps import PEAK_THRESHOLD
 from hmapjax.data.windows import window_to_image
 from hmapjax.geometry.box import NUM_CORNERS
-from hmapjax.scales import POOL_RADIUS_PX
+from hmapjax.scales import POOL_PER_CHANNEL, POOL_RADIUS_PX
 
 RADIUS_PX = POOL_RADIUS_PX
 """POI radius R in pixels of the back-end's 128 px window (scales.POOL_RADIUS_PX; paper
 fig. 7: accuracy saturates at 10 px)."""
-N_PER_CHANNEL = 60
-"""Samples per channel N_ch (fig. 7: going from 60 to 80 or more barely changes accuracy);
-8 * 60 = 480 correspondences."""
+N_PER_CHANNEL = POOL_PER_CHANNEL
+"""Samples per channel N_ch (scales.POOL_PER_CHANNEL; fig. 7: going from 60 to 80 or more
+barely changes accuracy); 8 * 60 = 480 correspondences."""
 THRESHOLD = PEAK_THRESHOLD
 """Minimum heatmap confidence of a sampled pixel; the GT heatmaps have a max of 1, and with
 their sigma of 4 px the pixels above 0.1 lie within 8.6 px of a peak, inside R
@@ -44,6 +47,35 @@ MAX_PER_CHANNEL = 256
 """Largest N_ch accepted: 8 * 256 = 2048 correspondences. A (2R + 1)^2 = 441-pixel POI at
 R = 10 holds ~314 pixels inside the disc, so more samples than this only add masked slots,
 while CorrNet's cost and memory grow linearly with the pool."""
+
+
+@dataclass(frozen=True)
+class PoolSpec:
+    """The hypothesis pool that a CorrNet is trained on and the back-end draws: R (px of the
+    128 px window), N_ch, the confidence threshold. The CorrNet task records it in its run
+    (config.corrnet.pool) and trains on pools of that R and N_ch; the estimator reads it
+    from the run and refuses a back-end config that draws another pool (a net trained on
+    480-point pools of R = 10 px scoring 240-point pools of R = 5 px is a silent drift)."""
+
+    radius: float = RADIUS_PX
+    n_per_channel: int = N_PER_CHANNEL
+    threshold: float = THRESHOLD
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def of_run(cls, corrnet_section) -> PoolSpec:
+        """The spec a CorrNet run config's `corrnet` section records; a run from before the
+        key was trained on the defaults (R 10, N_ch 60, threshold 0.1), which it gets."""
+        d = corrnet_section.get("pool")
+        if d is None:
+            return cls()
+        return cls(float(d["radius"]), int(d["n_per_channel"]), float(d["threshold"]))
+
+    def describe(self) -> str:
+        return (f"R = {self.radius:g} px, N_ch = {self.n_per_channel}, "
+                f"threshold {self.threshold:g}")
 
 
 def check_pool_size(n_per_channel: int, num_channels: int = NUM_CORNERS) -> None:

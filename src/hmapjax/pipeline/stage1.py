@@ -28,8 +28,9 @@ from flax import nnx
 from hmapjax.data.heatmaps import merge_heatmaps
 from hmapjax.data.patches import sample_patches
 from hmapjax.models.hourglass import window_maps
+from hmapjax.scales import REFERENCE_SIZE
 
-BACKEND_SIZE = 128
+BACKEND_SIZE = REFERENCE_SIZE  # scales owns the 128 px
 """Window side (px) the back-end works at (the paper's window)."""
 
 

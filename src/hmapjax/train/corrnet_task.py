@@ -24,10 +24,14 @@ from hmapjax import metrics
 from hmapjax.data.correspondences import corrnet_correspondences
 from hmapjax.geometry.pnp import REFINE_STEPS
 from hmapjax.models import corrnet
+from hmapjax.pipeline import hypotheses
 from hmapjax.pipeline.baselines import dlt_all, ransac_pnp
 
 # The leaves of a correspondence set the loss and the evaluation use (all batch-major).
 SET_KEYS = ("uv", "xyz", "valid", "inlier", "uv_true", "xyz_centre", "xyz_scale", "K", "R", "t")
+
+
+_NET = corrnet.CorrNetConfig()  # the loss weights', warm-up's and pose selection's defaults
 
 
 def corrnet_defaults() -> ml_collections.ConfigDict:
@@ -38,6 +42,9 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
     stage 1 is to one object, and pipeline.estimator refuses it for another), box
     mins/sizes (mm; used as given when obj_id is 0; a LineMOD-sized default), the
     generator's noise_px / peak_noise_px / wrong_peak_fraction / random_fraction,
+    pool: the hypothesis pool the net is trained on (pipeline.hypotheses.PoolSpec: radius R
+    and n_per_channel N_ch of the training sets, the threshold the back-end samples with);
+    recorded in config.json, so the back-end draws the same pool (a mismatch is an error),
     warmup_steps (classification only before), alpha / beta (eq. 8), top_fraction and
     top_per_channel (pose selection, models.corrnet.top_weight_mask), channel_offsets,
     channel_check, eval_size (held-out sets).
@@ -57,8 +64,10 @@ def corrnet_defaults() -> ml_collections.ConfigDict:
         model="paper", correlation=True, obj_id=0, dataset="",
         mins=(-50.0, -40.0, -30.0), sizes=(100.0, 80.0, 60.0),
         noise_px=0.3, peak_noise_px=2.0, wrong_peak_fraction=0.1, random_fraction=0.1,
-        warmup_steps=2000, alpha=1.0, beta=0.15, top_fraction=0.25, top_per_channel=True,
+        warmup_steps=_NET.warmup_steps, alpha=_NET.alpha, beta=_NET.beta,
+        top_fraction=_NET.top_fraction, top_per_channel=_NET.top_per_channel,
         channel_offsets=True, channel_check=True, eval_size=256,
+        pool=hypotheses.PoolSpec().as_dict(),
     ))
 
 
@@ -91,20 +100,17 @@ class CorrNetTask:
     def __init__(self, config):
         self.cc = config.corrnet
         resolve_box(self.cc)
-        self.net = corrnet.corrnet_config(
-            self.cc.model, warmup_steps=self.cc.warmup_steps, alpha=self.cc.alpha,
-            beta=self.cc.beta, top_fraction=self.cc.top_fraction,
-            # runs written before these keys existed: the CNe inputs, per-channel ranking
-            channel_offsets=self.cc.get("channel_offsets", False),
-            channel_check=self.cc.get("channel_check", False),
-            top_per_channel=self.cc.get("top_per_channel", True))
+        self.net = corrnet.from_config(self.cc)
+        self.pool = hypotheses.PoolSpec.of_run(self.cc)
+        hypotheses.check_pool_size(self.pool.n_per_channel)
 
     def _sets(self, key, n, correlation):
         c = self.cc
         d = corrnet_correspondences(
             key, n, c.mins, c.sizes, correlation=correlation, noise_px=c.noise_px,
             peak_noise_px=c.peak_noise_px, wrong_peak_fraction=c.wrong_peak_fraction,
-            random_fraction=c.random_fraction)
+            random_fraction=c.random_fraction, radius=self.pool.radius,
+            n_per_channel=self.pool.n_per_channel)
         return {k: d[k] for k in SET_KEYS}
 
     def init_model(self, config, rngs: nnx.Rngs):

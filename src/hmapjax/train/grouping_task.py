@@ -65,10 +65,7 @@ def grouping_defaults() -> ml_collections.ConfigDict:
 def net_config(gc) -> grouping.GroupingConfig:
     """The GroupingConfig of config.grouping (ConfigError on a bad name or field)."""
     try:
-        return grouping.parse_pg_name(
-            gc.name, heatmap_size=int(gc.heatmap_size), grid_size=int(gc.grid_size),
-            softmax=gc.softmax, learn_stn=bool(gc.learn_stn),
-            dropout_rate=float(gc.dropout_rate))
+        return grouping.from_config(gc)
     except ValueError as e:
         raise ConfigError(f"config.grouping: {e}") from e
 

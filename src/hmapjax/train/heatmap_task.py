@@ -14,7 +14,6 @@ pose accuracies of max + PnP and of DeepHMap's max + RANSAC as the harness runs 
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -29,14 +28,9 @@ from hmapjax.data.crop_pool import build_crop_pool, load_pool, save_pool
 from hmapjax.data.crops import CropConfig
 from hmapjax.data.heatmaps import corner_heatmaps, corner_inside
 from hmapjax.data.patches import patch_target_mask, sample_patches, sample_scaled_patches
+from hmapjax.models import hourglass
 from hmapjax.models.augment import augment, augment_config
-from hmapjax.models.hourglass import (
-    Hourglass,
-    HourglassConfig,
-    heatmap_loss,
-    hourglass_config,
-    output_uv,
-)
+from hmapjax.models.hourglass import Hourglass, heatmap_loss, output_uv
 from hmapjax.pipeline import evaluate as ev
 from hmapjax.pipeline.baselines import RANSAC_NAME
 from hmapjax.pipeline.stage1 import merged_heatmaps
@@ -86,7 +80,7 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
 class HeatmapTask:
     def __init__(self, config):
         self.hc = config.heatmap
-        self.net = stage1_net_config(self.hc)
+        self.net = hourglass.from_config(self.hc)
         if self.hc.corner_weight and not self.net.corner_head:
             raise ValueError("config.heatmap.corner_weight needs heatmap.arch.corner_head=True")
         if self.hc.crop_side and self.net.canvas:
@@ -215,18 +209,6 @@ def pool_file(hc, size: int) -> str:
     return (f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}_syn{hc.synthetic_fraction:g}"
             f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}"
             f"{'_canon' if hc.canonical_symmetry else '_raw'}.npz")
-
-
-def stage1_net_config(hc) -> HourglassConfig:
-    """The HourglassConfig of a stage-1 config (config.heatmap): the named one with
-    heatmap.arch's fields replaced (tuples from JSON lists)."""
-    over = {k: tuple(v) if isinstance(v, list | tuple) else v
-            for k, v in dict(hc.get("arch", {}) or {}).items()}
-    base = hourglass_config(hc.model)
-    unknown = sorted(set(over) - {f.name for f in dataclasses.fields(base)})
-    if unknown:
-        raise ValueError(f"config.heatmap.arch: unknown HourglassConfig fields {unknown}")
-    return dataclasses.replace(base, **over)
 
 
 def _ramp(step, steps):

@@ -58,7 +58,7 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from hmapjax import ckpt
+from hmapjax import ckpt, runs
 from hmapjax.ckpt import CheckpointError
 from hmapjax.train import sharding
 from hmapjax.train.config import (
@@ -138,22 +138,15 @@ def resolve_config(config) -> ml_collections.ConfigDict:
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
     """Refuse a workdir that holds a run of another config; else (re)write config.json."""
     saved, source = None, None
-    cfg_path = workdir / "config.json"
+    cfg_path = workdir / runs.CONFIG
     if cfg_path.exists():
         try:
-            saved, source = json.loads(cfg_path.read_text()), cfg_path
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{cfg_path} is not valid JSON ({e}); move it away to start "
-                              f"a new run there") from None
+            saved, source = runs.read_config(workdir), cfg_path
+        except runs.RunError as e:
+            raise ConfigError(f"{e}; move it away to start a new run there") from None
     else:  # the newest step whose metadata still reads (a damaged one has no config)
         for step in ckpts.all_steps()[::-1]:
             if (saved := ckpts.config(step)) is not None:
@@ -169,7 +162,7 @@ def check_workdir(config, workdir: Path, ckpts: ckpt.Checkpoints) -> None:
                 f"workdir {workdir} holds a run of another config ({source}); differing keys: "
                 f"{'; '.join(diff)}. Use another --workdir, or delete this one to start over")
     if jax.process_index() == 0:
-        _write_atomic(cfg_path, config.to_json(indent=2) + "\n")
+        runs.write_config(workdir, config.to_json(indent=2) + "\n")
 
 
 # -- the workdir lock --------------------------------------------------------------------------
@@ -273,16 +266,7 @@ def lock_workdir(workdir) -> WorkdirLock:
 
 def _cut_log(path: Path, step: int) -> None:
     """Keep the log lines of steps <= step (a resumed run rewrites what came after)."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):
-            continue  # a line cut short by a kill
-    _write_atomic(path, "".join(f"{line}\n" for line in keep))
+    runs.cut_log(path.parent, step)
 
 
 def jsonable(x):
@@ -341,10 +325,10 @@ def restore_model(workdir, *, best: bool = False, config=None):
     files when none restores. The config is read from workdir/config.json unless given."""
     workdir = Path(workdir)
     if config is None:
-        cfg_path = workdir / "config.json"
-        if not cfg_path.exists():
-            raise ConfigError(f"{cfg_path} does not exist: not a train workdir")
-        config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
+        try:
+            config = ml_collections.ConfigDict(runs.read_config(workdir))
+        except (FileNotFoundError, runs.RunError) as e:
+            raise ConfigError(str(e)) from None
     config = resolve_config(config)
     task, tx, _ = _build(config)
     graphdef, make_state = state_maker(task, config, tx)

@@ -1,0 +1,262 @@
+"""A training run's folder: the one module that knows its layout (below pipeline/ and train/;
+both read runs through it).
+
+    WORKDIR/
+      config.json          the resolved run config (train writes it before the first step)
+      log.jsonl            one JSON record a line: a TrainRecord every log_every steps, an
+                           EvalRecord after each evaluation (train.writer writes them)
+      checkpoints/<step>/  the train state of each kept step (ckpt.py, orbax)
+      events.out.tfevents.*  the same scalars for TensorBoard, when tensorboardX is there
+
+A run folder (`RUN_DIR`, the demo's for instance) holds stage runs one or two levels down;
+`find_stages` classifies them by their config's task. `restore_params` rebuilds a stage's
+net from its config (the models' own `from_config`) and restores its parameters alone: no
+optimiser, nothing of train/. Everything is read, never guessed from folder names: a
+missing or malformed file is a RunError (FileNotFoundError when the folder is no run)
+naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import warnings
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from hmapjax import ckpt
+from hmapjax.bop.write import atomic_write
+
+__all__ = ["CONFIG", "LOG", "CHECKPOINTS", "RunError", "TrainRecord", "EvalRecord",
+           "read_config", "write_config", "read_log", "last_eval", "cut_log", "write_text",
+           "latest_step", "find_stages", "Restored", "restore_params", "STAGE_TASKS"]
+
+CONFIG, LOG, CHECKPOINTS = "config.json", "log.jsonl", "checkpoints"
+
+
+class RunError(ValueError):
+    """A run folder's file is malformed (the message names it)."""
+
+
+# -- config.json -------------------------------------------------------------------------------
+
+def read_config(workdir) -> dict:
+    """The run config of `workdir` (a plain dict, as written)."""
+    path = Path(workdir) / CONFIG
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: not a train workdir")
+    try:
+        cfg = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RunError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(cfg, dict):
+        raise RunError(f"{path}: expected a JSON object, got {type(cfg).__name__}")
+    return cfg
+
+
+def write_text(path, text: str) -> None:
+    """Write `text` to `path` atomically (a temporary file renamed over it): the one writer
+    of a run folder's small files."""
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def write_config(workdir, config_json: str) -> None:
+    write_text(Path(workdir) / CONFIG, config_json)
+
+
+# -- log.jsonl ---------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class TrainRecord:
+    """A training interval's line: the step it ends at and its scalars (loss and the task's
+    metrics as interval means, lr, skipped, skipped_total, steps_per_s; None for a NaN)."""
+    step: int
+    scalars: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalRecord:
+    """An evaluation's line: the step and the task's evaluate() metrics."""
+    step: int
+    metrics: dict[str, Any]
+
+
+def _record(line: str, path: Path, n: int) -> TrainRecord | EvalRecord:
+    try:
+        d = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise RunError(f"{path}, line {n}: not valid JSON ({e})") from None
+    if not isinstance(d, dict) or not isinstance(d.get("step"), int):
+        raise RunError(f"{path}, line {n}: a record needs an integer 'step'")
+    if "eval" in d:
+        return EvalRecord(d["step"], dict(d["eval"]))
+    return TrainRecord(d["step"], {k: v for k, v in d.items() if k != "step"})
+
+
+def read_log(workdir) -> list[TrainRecord | EvalRecord]:
+    """The records of workdir/log.jsonl in order ([] when there is no log yet). A last line
+    cut short (a process killed while writing it) is dropped; a bad line before it is a
+    RunError naming the file and line."""
+    path = Path(workdir) / LOG
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    out = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(_record(line, path, n))
+        except RunError:
+            if n == len(lines) and not path.read_text().endswith("\n"):
+                break  # the line being written when the process died
+            raise
+    return out
+
+
+def last_eval(workdir) -> dict:
+    """The metrics of the last evaluation workdir logged ({} when none)."""
+    evals = [r for r in read_log(workdir) if isinstance(r, EvalRecord)]
+    return evals[-1].metrics if evals else {}
+
+
+def cut_log(workdir, step: int) -> None:
+    """Drop the log records after `step` (a run resumed from that step's checkpoint logs
+    them again), atomically; a last line cut short goes too."""
+    path = Path(workdir) / LOG
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int) and rec["step"] <= step:
+            keep.append(line)
+    write_text(path, "".join(f"{line}\n" for line in keep))
+
+
+# -- checkpoints -------------------------------------------------------------------------------
+
+def latest_step(workdir) -> int | None:
+    """The newest saved step of the run (None when it has saved none)."""
+    steps = ckpt.saved_steps(Path(workdir) / CHECKPOINTS)
+    return steps[-1] if steps else None
+
+
+class Restored(NamedTuple):
+    model: Any     # the nnx.Module with the run's parameters (and batch-norm statistics)
+    step: int      # the checkpoint step restored
+    config: dict   # the run's config.json
+
+
+def _net(task: str, cfg: dict, workdir: Path):
+    """The nnx module class and its config, built from the run config by the models' own
+    from_config (the one place each stage's config becomes a net)."""
+    from hmapjax.models import corrnet, grouping, hourglass
+
+    builders = {"heatmap": (hourglass.Hourglass, hourglass.from_config),
+                "grouping": (grouping.Grouping, grouping.from_config),
+                "corrnet": (corrnet.CorrNet, corrnet.from_config)}
+    if task not in builders:
+        raise RunError(f"task {task!r} is not a pipeline stage ({sorted(builders)}); "
+                       f"hmapjax.train.restore_model rebuilds any task's train state")
+    cls, from_config = builders[task]
+    section = cfg.get(task)
+    if not isinstance(section, dict):
+        raise RunError(f"{workdir / CONFIG} has no '{task}' section")
+    try:
+        return cls, from_config(section)
+    except KeyError as e:
+        raise RunError(
+            f"{workdir / CONFIG} has no '{task}.{e.args[0]}' (a run from an hmapjax before "
+            f"the key): add it with the value the run was trained with, or rebuild the "
+            f"whole train state with hmapjax.train.restore_model, which fills today's "
+            f"defaults") from None
+
+
+STAGE_TASKS = ("heatmap", "grouping", "corrnet")
+
+
+def restore_params(workdir, *, task: str | None = None, best: bool = False) -> Restored:
+    """The net of a stage run (task heatmap, grouping or corrnet) with the parameters of its
+    latest checkpoint that restores (the best by the run's best_metric with best=True);
+    damaged steps are skipped with ckpt's DamagedCheckpointWarning. Only the parameters
+    and the model's other variables are read, not the optimiser state. `task`: the task
+    the caller expects (a RunError names both when the run is another's)."""
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    workdir = Path(workdir)
+    cfg = read_config(workdir)
+    if task is not None and cfg.get("task") != task:
+        raise RunError(f"{workdir}: a run of task {cfg.get('task')!r}, expected {task!r}")
+    cls, net = _net(cfg.get("task"), cfg, workdir)
+    abstract = nnx.eval_shape(lambda: cls(net, rngs=nnx.Rngs(0)))
+    graphdef, params, rest = nnx.split(abstract, nnx.Param, ...)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = ckpt.abstract_like({"step": jax.ShapeDtypeStruct((), np.int32), "params": params,
+                                 "rest": rest}, device)
+    ckdir = workdir / CHECKPOINTS
+    if not ckpt.saved_steps(ckdir):
+        raise FileNotFoundError(f"no checkpoint in {ckdir}")
+    with ckpt.Checkpoints(ckdir, keep=int(cfg.get("keep", 3)),
+                          best_metric=cfg.get("best_metric") or None,
+                          best_mode=cfg.get("best_mode", "min")) as ckpts:
+        step, tree = (ckpts.restore_best if best else ckpts.restore_latest)(target,
+                                                                            partial=True)
+    return Restored(nnx.merge(graphdef, tree["params"], tree["rest"]), int(step), cfg)
+
+
+# -- a run folder of stages --------------------------------------------------------------------
+
+def find_stages(run_dir) -> dict:
+    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': [workdir, ...],
+    'corrnet_nocc': [...]} (one CorrNet per object box) of the train workdirs (holding
+    config.json and checkpoints/) one or two levels under run_dir, classified by task
+    (corrnet by corrnet.correlation). A folder named obj_XXXXXX whose config is another
+    object's is a ValueError; later duplicate stage-1 / grouping runs warn and are
+    ignored (Estimator keeps the first CorrNet of each box)."""
+    root = Path(run_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"run folder {root} does not exist")
+    found: dict = {"stage1": {}}
+    for cfg_path in sorted(list(root.glob(f"*/{CONFIG}")) + list(root.glob(f"*/*/{CONFIG}"))):
+        wd = cfg_path.parent
+        if not (wd / CHECKPOINTS).is_dir():
+            continue
+        try:
+            cfg = read_config(wd)
+        except RunError as e:
+            warnings.warn(f"{e}; skipped", stacklevel=2)
+            continue
+        task = cfg.get("task")
+        named = re.fullmatch(r"obj_(\d+)", wd.name)
+        if task == "heatmap":
+            obj = int(cfg["heatmap"]["obj_id"])
+            if named and int(named.group(1)) != obj:
+                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
+                                 f"but its config.json trains object {obj} (heatmap.obj_id); "
+                                 f"rename the folder obj_{obj:06d} or fix the config")
+            if obj in found["stage1"]:
+                warnings.warn(f"{wd}: a second stage-1 run of object {obj}, ignored",
+                              stacklevel=2)
+                continue
+            found["stage1"][obj] = wd
+        elif task == "corrnet":  # one per object box: a list
+            name = "corrnet" if cfg["corrnet"].get("correlation", True) else "corrnet_nocc"
+            obj = int(cfg["corrnet"].get("obj_id", 0) or 0)
+            if named and int(named.group(1)) != obj:
+                raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
+                                 f"but its config.json trains a CorrNet of object {obj}'s box "
+                                 f"(corrnet.obj_id); rename the folder or fix the config")
+            found.setdefault(name, []).append(wd)
+        elif task == "grouping":
+            if "grouping" in found:
+                warnings.warn(f"{wd}: a second grouping run, ignored", stacklevel=2)
+                continue
+            found["grouping"] = wd
+    return found
