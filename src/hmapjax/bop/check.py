@@ -37,12 +37,8 @@ same parsers and records a Problem for each bad entry and value, then goes on. I
     ones between) are decoded in full, with their masks; sample=None decodes every one
     (check-bop --all-images).
 
-It never writes to the dataset. Measured on 2 shared CPU cores: the lmo-tiny fixture (5
-models, 7 scenes, 13 images) takes 0.3 s (plus 0.7 s to import trimesh); an LM-O-sized
-test scene (1200 images of 5 instances, hard-linked from the fixture's: 14,400 image
-files) 1.4 s, and 36 s with every image decoded (about 30 ms an image with its depth and
-10 masks), so real LM-O (8 objects, ~1200 test images) should take 2 s by default and
-under a minute with --all-images.
+It never writes to the dataset. Its cost is in the image decoding: by default it grows
+with the scenes, not the images (docs/real_data.md has timings).
 """
 
 from __future__ import annotations

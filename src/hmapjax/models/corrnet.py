@@ -429,8 +429,8 @@ def top_weight_mask(weights, valid, top_fraction, min_points=MIN_POINTS, channel
     channels=None ranks the whole pool (at least min_points kept); channels=C ranks each of
     the C channel-major runs on its own (at least 1 per channel), so every corner with a
     positive weight keeps a share. Ranked globally, a net whose weights favour a few
-    clusters hands the PnP fewer than 6 corners: 69% of the held-out pools of the demo's
-    CorrNet at top_fraction 0.25 (2-D 5 px 1.6% globally, 19% per channel).
+    clusters hands the PnP fewer than MIN_POINTS corners (docs/results.md, "Stage 3", has
+    what that cost the demo's CorrNet).
     """
     if channels is not None:
         shape = weights.shape

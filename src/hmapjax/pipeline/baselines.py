@@ -47,15 +47,9 @@ Why R: a cluster's hypotheses lie within R of its peak, so at the right pose a c
 cluster is (nearly) all inliers, and the final fit on them does not depend on which
 minimal set won. A tau well below R leaves the consensus flat for every pose whose
 corners fall within R - tau of the cluster centres, and the fit drifts across that
-plateau (the refit, RANSAC_REFINE_ROUNDS, drains it only slowly). Measured (cv2 5.1, 500
-iterations): on exact pools (Gaussian target heatmaps, max grouping, 20% of the slots
-replaced by uniform window points; tests/test_backend.py's windows) mean corner error of
-three windows 1.7-2.5 image px at tau 8 without the refit, 1.1-1.8 with it, 0.34-0.60 at
-tau 10 with it; on CorrNet's CC evaluation pools (data.correspondences defaults: peak
-jitter 2 px, 10% wrong peaks, 10% random points; 256 pools) 2-D 5 px 98.0% / median 2.98
-window px at tau 8 without the refit, 98.4% / 2.01 at tau 10 with it (lmo-tiny object 2's
-box: 94.1% -> 98.8%; without CC 70.7% -> 86.7%). The cost: a wrong cluster, its peak D px
-off, starts to count once D < R + tau."""
+plateau (the refit, RANSAC_REFINE_ROUNDS, drains it only slowly); docs/results.md
+("Stage 3", the RANSAC baseline) has what tau 8 vs 10 and the refit measured. The cost: a
+wrong cluster, its peak D px off, starts to count once D < R + tau."""
 RANSAC_CONFIDENCE = 0.99
 """cv2.solvePnPRansac's confidence: it stops once an all-inlier minimal set has been drawn
 with this probability (at the best consensus's inlier share)."""

@@ -47,11 +47,9 @@ be cut. Two defences, and a count:
     (they are drawn in part, never silently). It is 0 in every case the tests and the
     benchmark render; a scene generator should check it and raise extra_tiles or lower
     max_edge when it is not.
-Measured on 2 CPU cores shared with other jobs (benchmarks/bench_render.py, B=64; two
-runs): 128x128 crops of a 5120-face mesh 115-185/s vmapped (extra_tiles=0; 1.25-1.9x an
-OpenCV fillConvexPoly painter's loop, 8x the all-pixels x all-triangles jnp test);
-640x480 frames of it 45-68/s (0.4-0.6x the painter: a frame is mostly per-pixel work, the
-painter's per-triangle); a 5-object scene (175k padded faces) 3-5/s (1.5-2.5x the painter).
+Speed: benchmarks/bench_render.py times crops, frames and scenes against an OpenCV
+fillConvexPoly painter's loop and the all-pixels x all-triangles jnp test (its docstring
+and docs/results.md have the numbers).
 
 Shading: albedo * (ambient + (1 - ambient) * max(0, n . l)), l = light_dir normalised (the
 direction from the surface towards the light, camera frame). Albedo is the per-vertex
