@@ -65,13 +65,15 @@ def default_config() -> ml_collections.ConfigDict:
     c.max_skipped = 10       # stop when this many consecutive steps had a non-finite loss
     c.distributed = False    # jax.distributed.initialize() first (multi-host)
     c.progress = True        # tqdm bar on stderr
+    c.tensorboard = True     # also write the logged scalars to a TensorBoard event file in
+    #                          the workdir (needs tensorboardX: pip install 'hmapjax[tb]')
     return c
 
 
 # keys that may change between a run and its resumption (they do not change the numbers
 # of the steps both runs make); every other key must match the saved config.json.
 RESUME_SAFE_KEYS = ("steps", "log_every", "eval_every", "ckpt_every", "keep", "max_skipped",
-                    "distributed", "progress")
+                    "distributed", "progress", "tensorboard")
 
 
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
