@@ -2,6 +2,11 @@
 
     hmapjax train --config experiments/toy.py:small --workdir runs/toy --config.steps=200
 
+train() is the one-member case of the loop body `run_members`, which a sweep
+(train/sweep.py) runs with K members vmapped into one step; the step function (a Stepper)
+is all that differs, so logging, evaluation, checkpoints, resume and the NaN stop are the
+same for both.
+
 What it does, in order:
   1. `jax.distributed.initialize()` when config.distributed (multi-host: run the same
      command on every host; the cluster is found from the environment, e.g. SLURM or
@@ -27,12 +32,15 @@ What it does, in order:
      CheckpointError naming the directory, steps and files.
   5. Jits one step that makes the batch on device from (seed, step), shards it over the
      "data" mesh axis (train/sharding.py), and applies the update; the state is donated.
-  6. Every config.log_every steps: a JSON line in workdir/log.jsonl with the interval means
-     of loss and metrics, skipped steps, lr and steps/s (the only device_get, besides the
-     skip-streak check every config.max_skipped steps).
-     Every config.eval_every steps (and at each checkpoint): task.evaluate, a JSON line
-     {"step", "eval": {...}}. Every config.ckpt_every steps and at the end: a checkpoint
-     (ckpt.py; the latest config.keep plus the best by config.best_metric).
+  6. Every config.log_every steps: a record of the interval means of loss and metrics,
+     skipped steps, lr and steps/s (the only device_get, besides the skip-streak check
+     every config.max_skipped steps), written by train/writer.py as a JSON line in
+     workdir/log.jsonl and, with config.tensorboard and tensorboardX installed, as
+     TensorBoard scalars in an event file in the workdir.
+     Every config.eval_every steps (and at each checkpoint): task.evaluate, a record
+     {"step", "eval": {...}} (TensorBoard tags eval/...). Every config.ckpt_every steps and
+     at the end: a checkpoint (ckpt.py; the latest config.keep plus the best by
+     config.best_metric).
   7. Non-finite loss/grads: the step is not applied (steps.py). When config.max_skipped
      consecutive steps were skipped the run stops with NonFiniteLossError; no checkpoint
      is written during a streak of skipped steps, so the latest checkpoint is good.
@@ -49,6 +57,7 @@ import os
 import socket
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -77,10 +86,12 @@ from hmapjax.train.steps import (
     step_keys,
 )
 from hmapjax.train.tasks import get_task
+from hmapjax.train.writer import MetricWriter
 
 __all__ = ["train", "TrainResult", "NonFiniteLossError", "WorkdirLockedError", "CheckpointError",
            "lock_workdir", "WorkdirLock", "resolve_config", "restore_model", "make_step_fn",
-           "state_maker"]
+           "state_maker", "Member", "Stepper", "run_members", "restore_members",
+           "prepare_single"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -362,7 +373,8 @@ def restore_model(workdir, *, best: bool = False, config=None):
 def train(config, workdir) -> TrainResult:
     """Train `config` in `workdir` (created if needed); resumes from its latest checkpoint
     that restores. Holds the workdir's lock throughout (WorkdirLockedError when another
-    train holds it). See the module docstring for what is written and when."""
+    train holds it). See the module docstring for what is written and when. This is the
+    one-member case of the loop a sweep runs (run_members; train/sweep.py)."""
     if config.get("distributed", False):
         jax.distributed.initialize()
     config = resolve_config(config)
@@ -383,7 +395,13 @@ def train(config, workdir) -> TrainResult:
             check_workdir(config, workdir, ckpts)
             if callable(getattr(task, "prepare", None)):
                 task.prepare(config, workdir)
-            return _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead)
+            member = Member(config, workdir, ckpts)
+            graphdef, state, start, stepper = prepare_single(member, task, tx, lr_fn, lead)
+            out = run_members([member], task, evaluate, graphdef, state, start, stepper,
+                              lead=lead, desc=f"train {config.task}")
+            return TrainResult(state=out.state, graphdef=graphdef, start_step=start,
+                               logs=out.logs[0], evals=out.evals[0],
+                               best_step=ckpts.best_step(), traces=out.traces)
         finally:
             ckpts.close()
     finally:
@@ -391,65 +409,160 @@ def train(config, workdir) -> TrainResult:
             lock.release()
 
 
-def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
-    from tqdm import tqdm
+# -- the loop body, for K >= 1 members ---------------------------------------------------------
 
+@dataclasses.dataclass
+class Member:
+    """One model the loop trains: its resolved config and, with a run folder, the folder
+    (config.json, log.jsonl, event file) and its open Checkpoints."""
+
+    config: Any
+    workdir: Path | None = None
+    ckpts: ckpt.Checkpoints | None = None
+    label: str = ""             # how messages name it: "" for train(), "sweep member 2 (...)"
+
+
+@dataclasses.dataclass
+class Stepper:
+    """What differs between one member and a vmapped group of K: the step and how the
+    state is read per member. The loop body (run_members) is the same for both."""
+
+    step: Callable              # state -> (state, metrics); metrics () or (K,) arrays
+    split: Callable             # state -> [TrainState of member k] (for evaluate and save)
+    traces: Callable            # () -> how often the step was traced
+
+
+@dataclasses.dataclass
+class LoopOut:
+    state: Any                  # the final state (stacked for K > 1)
+    logs: list[list[dict]]      # per member, the log records written
+    evals: list[list[dict]]     # per member, the {"step", "eval"} records written
+    traces: int
+
+
+def restore_members(members: list[Member], makers, sharding_, lead: bool):
+    """(start step, [restored TrainState per member] or None for a fresh start): each
+    member's latest checkpoint that restores (damaged newer ones warned about and set
+    aside, as for one run), into the shapes of makers[k]() (TrainState at step 0) with
+    `sharding_` (None: each leaf's own). Members of one group must resume from the same
+    step (ConfigError naming each member's step otherwise)."""
+    got = []
+    for m, make in zip(members, makers, strict=True):
+        if m.ckpts is None:
+            got.append((None, None))
+            continue
+        got.append(m.ckpts.restore_latest(  # the newest that restores (warns of the others)
+            ckpt.abstract_like(jax.eval_shape(make), sharding_)))
+    steps = [s for s, _ in got]
+    if len(set(steps)) > 1:
+        where = "; ".join(f"{m.label or m.workdir}: "
+                          + ("no checkpoint" if s is None else f"step {s}")
+                          for m, s in zip(members, steps, strict=True))
+        raise ConfigError(
+            f"the members of one sweep group must resume from the same step, but {where}. "
+            f"(A sweep killed while saving leaves its members apart.) Move the newer "
+            f"checkpoint step folders out of the members' checkpoints/ to resume all from "
+            f"the oldest step, or delete the member folders to start over")
+    start = steps[0]
+    if start is None:
+        return 0, None
+    for m in members:
+        if damaged := [s for s in m.ckpts.all_steps() if s > start]:
+            # newer steps that did not restore: out of the way, so the run can save them again
+            moved = m.ckpts.set_aside(damaged)
+            if lead:
+                print(f"{m.workdir}: resuming from step {start}; moved the damaged checkpoint "
+                      f"step(s) {damaged} to {', '.join(map(str, moved))}", file=sys.stderr,
+                      flush=True)
+    return start, [st for _, st in got]
+
+
+def prepare_single(member: Member, task, tx, lr_fn, lead: bool):
+    """(graphdef, state, start, Stepper) of one member trained alone: the unvmapped step of
+    make_step_fn, sharded over the data mesh; the state restored from the member's latest
+    checkpoint, else initialised on device."""
+    config = member.config
     mesh = sharding.data_mesh()
     repl = sharding.replicated(mesh)
     shapes = jax.eval_shape(
         lambda: task.batch(config, step_keys(config.seed, jnp.int32(0))[0], jnp.int32(0)))
     sharding.check_batch(shapes, mesh, config.batch_size)
-
     graphdef, make_state = state_maker(task, config, tx)
-    start, state = ckpts.restore_latest(  # the newest that restores (warns of the others)
-        ckpt.abstract_like(jax.eval_shape(make_state), repl))
-    if state is None:  # a fresh run: initialise on device, in one compiled program
-        state = jax.jit(make_state, out_shardings=repl)()
-    elif damaged := [s for s in ckpts.all_steps() if s > start]:
-        # newer steps that did not restore: out of the way, so the run can save them again
-        moved = ckpts.set_aside(damaged)
-        if lead:
-            print(f"{workdir}: resuming from step {start}; moved the damaged checkpoint "
-                  f"step(s) {damaged} to {', '.join(map(str, moved))}", file=sys.stderr,
-                  flush=True)
-    start = start or 0
-    log_path = workdir / "log.jsonl"
+    start, restored = restore_members([member], [make_state], repl, lead)
+    # a fresh run: initialise on device, in one compiled program
+    state = restored[0] if restored else jax.jit(make_state, out_shardings=repl)()
+    step_fn, traces = make_step_fn(config, task, tx, lr_fn, graphdef, mesh)
+    return graphdef, state, start, Stepper(step=step_fn, split=lambda s: [s], traces=traces)
+
+
+def records(host: list[dict], done: int, skipped_total, steps_per_s: float) -> list[dict]:
+    """Per member, one log record of the interval's metrics (host: one dict of () or (K,)
+    arrays per step): means over the applied steps (a skipped step's loss is NaN), the
+    skipped count, the last lr, the total skipped and the speed."""
+    k_members = len(skipped_total)
+    vals = {k: np.stack([np.reshape(np.asarray(m[k], np.float64), (k_members,)) for m in host])
+            for k in host[-1]}
+    out = []
+    for k in range(k_members):
+        rec: dict[str, Any] = {"step": done}
+        for name, v in vals.items():
+            col = v[:, k]
+            if name == "skipped":
+                rec[name] = int(col.sum())
+            elif name == "lr":
+                rec[name] = jsonable(col[-1])
+            else:
+                ok = np.isfinite(col)
+                rec[name] = jsonable(col[ok].mean()) if ok.any() else None
+        rec["skipped_total"] = int(skipped_total[k])
+        rec["steps_per_s"] = round(steps_per_s, 2)
+        out.append(rec)
+    return out
+
+
+def run_members(members: list[Member], task, evaluate, graphdef, state, start: int,
+                stepper: Stepper, *, lead: bool, desc: str) -> LoopOut:
+    """The loop body, for one member or a group of K trained together: from step `start`
+    to config.steps, the step of `stepper`; every log_every steps a log record per member,
+    every eval_every steps (and at each checkpoint) evaluate per member, every ckpt_every
+    steps (and at the end) a checkpoint per member; the NaN streak stop. The loop keys
+    (steps, log_every, ...) are the first member's: a group shares them."""
+    from tqdm import tqdm
+
+    config = members[0].config
+    n = len(members)
     if lead:
-        _cut_log(log_path, start)
-
-    step_fn, count_traces = make_step_fn(config, task, tx, lr_fn, graphdef, mesh)
-
-    logs, evals, pending = [], [], []
-    last_eval: tuple[int, dict] | None = None
-    pending_save = False
+        for m in members:
+            if m.workdir is not None:
+                _cut_log(m.workdir / "log.jsonl", start)
+    writers = [MetricWriter(m.workdir if lead else None, tensorboard=config.tensorboard,
+                            start_step=start) for m in members]
+    logs: list[list[dict]] = [[] for _ in members]
+    evals: list[list[dict]] = [[] for _ in members]
+    last_eval: list[tuple[int, dict] | None] = [None] * n
+    pending, pending_save = [], False
     t_last, s_last = time.perf_counter(), start
-    log_file = open(log_path, "a") if lead else None  # closed in the finally below
 
-    def write(record):
-        if log_file is not None:
-            log_file.write(json.dumps(record) + "\n")
-            log_file.flush()
-
-    def run_eval(step):
-        nonlocal last_eval
-        if last_eval is not None and last_eval[0] == step:
-            return last_eval[1]
-        result = {k: float(v) for k, v in evaluate(
-            nnx.merge(graphdef, state.params, state.rest), config).items()}
-        if config.best_metric and config.best_metric not in result:
-            raise ConfigError(f"config.best_metric {config.best_metric!r} is not among the "
-                              f"metrics task {config.task!r} evaluates: {sorted(result)}")
-        last_eval = (step, result)
-        evals.append({"step": step, "eval": result})
-        write({"step": step, "eval": {k: jsonable(v) for k, v in result.items()}})
+    def run_eval(k, step, member_state):
+        if last_eval[k] is not None and last_eval[k][0] == step:
+            return last_eval[k][1]
+        c = members[k].config
+        result = {name: float(v) for name, v in evaluate(
+            nnx.merge(graphdef, member_state.params, member_state.rest), c).items()}
+        if c.best_metric and c.best_metric not in result:
+            raise ConfigError(f"config.best_metric {c.best_metric!r} is not among the "
+                              f"metrics task {c.task!r} evaluates: {sorted(result)}")
+        last_eval[k] = (step, result)
+        evals[k].append({"step": step, "eval": result})
+        writers[k].write_scalars(step, {"eval": {name: jsonable(v) for name, v in result.items()}})
         return result
 
     bar = tqdm(total=config.steps, initial=start, disable=not (config.progress and lead),
-               desc=f"train {config.task}", dynamic_ncols=True)
+               desc=desc, dynamic_ncols=True)
     try:
         for s in range(start, config.steps):
             with jax.transfer_guard("disallow"):  # the step runs on device alone
-                state, metrics = step_fn(state)
+                state, metrics = stepper.step(state)
             pending.append(metrics)
             bar.update(1)
             done = s + 1
@@ -459,50 +572,56 @@ def _run(config, workdir, task, evaluate, tx, lr_fn, ckpts, lead):
                 done % config.eval_every == 0 or last)
             is_ckpt = done % config.ckpt_every == 0 or last or pending_save
             if is_log:
-                host = jax.device_get(pending)
+                host, skipped = jax.device_get((pending, state.skipped))
                 pending = []
                 now = time.perf_counter()
-                record = {"step": done}
-                for k in host[-1]:
-                    vals = np.asarray([m[k] for m in host], np.float64)
-                    if k == "skipped":
-                        record[k] = int(vals.sum())
-                    elif k == "lr":
-                        record[k] = jsonable(vals[-1])
-                    else:  # means over the applied steps (a skipped step's loss is NaN)
-                        ok = np.isfinite(vals)
-                        record[k] = jsonable(vals[ok].mean()) if ok.any() else None
-                record["skipped_total"] = int(state.skipped)
-                record["steps_per_s"] = round((done - s_last) / max(now - t_last, 1e-9), 2)
+                recs = records(host, done, np.reshape(skipped, (n,)),
+                               (done - s_last) / max(now - t_last, 1e-9))
                 t_last, s_last = now, done
-                logs.append(record)
-                write(record)
-                bar.set_postfix(loss=record.get("loss"), refresh=False)
+                for k, rec in enumerate(recs):
+                    logs[k].append(rec)
+                    writers[k].write_scalars(done, {key: v for key, v in rec.items()
+                                                    if key != "step"})
+                if n == 1:
+                    bar.set_postfix(loss=recs[0].get("loss"), refresh=False)
+                else:
+                    losses = [r["loss"] for r in recs if r.get("loss") is not None]
+                    bar.set_postfix(best_loss=min(losses) if losses else None, refresh=False)
             if is_log or is_ckpt or is_eval or done % config.max_skipped == 0:
-                streak = int(state.streak)
+                streaks = np.reshape(jax.device_get(state.streak), (n,))
+                worst = int(np.argmax(streaks))
+                streak = int(streaks[worst])
                 if streak >= config.max_skipped:
-                    good = ckpts.latest_step()
+                    m = members[worst]
+                    good = m.ckpts.latest_step() if m.ckpts is not None else None
                     raise NonFiniteLossError(
-                        f"the loss or its gradients were non-finite for {streak} consecutive "
+                        (f"{m.label}: " if m.label else "")
+                        + f"the loss or its gradients were non-finite for {streak} consecutive "
                         f"steps ({done - streak + 1}..{done}; config.max_skipped="
                         f"{config.max_skipped}); stopped without applying them. Last good "
                         f"checkpoint: "
-                        + (f"step {good} in {ckpts.directory}" if good is not None
+                        + (f"step {good} in {m.ckpts.directory}" if good is not None
                            else "none (no checkpoint was saved)"))
             else:
                 streak = 0
+            parts = None  # the members' states at this step, split once when needed
             if is_eval:
-                run_eval(done)
+                parts = stepper.split(state)
+                for k in range(n):
+                    run_eval(k, done, parts[k])
             if is_ckpt:
                 if streak > 0:  # params unchanged since the streak began; save after it
-                    pending_save = True
+                    pending_save = True  # (all members together: they stay at one step)
                     continue
-                metrics_c = run_eval(done) if evaluate is not None else None
-                ckpts.save(done, state, metrics=metrics_c, config=json.loads(config.to_json()))
+                parts = parts if parts is not None else stepper.split(state)
+                for k, m in enumerate(members):
+                    metrics_c = run_eval(k, done, parts[k]) if evaluate is not None else None
+                    if m.ckpts is not None:
+                        m.ckpts.save(done, parts[k], metrics=metrics_c,
+                                     config=json.loads(m.config.to_json()))
                 pending_save = False
     finally:
         bar.close()
-        if log_file is not None:
-            log_file.close()
-    return TrainResult(state=state, graphdef=graphdef, start_step=start, logs=logs,
-                       evals=evals, best_step=ckpts.best_step(), traces=count_traces())
+        for w in writers:
+            w.close()
+    return LoopOut(state=state, logs=logs, evals=evals, traces=stepper.traces())

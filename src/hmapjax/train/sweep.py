@@ -38,20 +38,27 @@ member's config). A key that does reach the graphdef or the shapes is caught whe
 members' states are stacked.
 
 With a workdir, member i gets workdir/member_{i:02d}/ laid out as a train() workdir
-(config.json, log.jsonl, checkpoints/ with the final state), so restore_model() reads it
-and `hmapjax train` with that member's config (and a larger --config.steps) continues it.
+(config.json, log.jsonl, a TensorBoard event file, checkpoints/), so restore_model() reads
+it and `hmapjax train` with that member's config (and a larger --config.steps) continues it.
 
-Speed (benchmarks/bench_sweep.py, 2-core CPU shared with other runs): the win is the
-compile, paid once instead of K times, and the per-step overhead; the arithmetic is the
-same. 8 toy MLPs: 8x faster per step than one after another (overhead-bound); 8 PG
-models, 3 ms to 0.5 s per member-step: about 1-1.2x (compute-bound). An accelerator,
-which one small model leaves mostly idle, is where the vmap should pay most (not
-measured here).
+The loop is train()'s (loop.run_members): the same log records per member, evaluation per
+member every config.eval_every steps and at each checkpoint, checkpoints every
+config.ckpt_every steps and at the end (the best by config.best_metric kept per member),
+and resume: run_sweep on a workdir that holds a killed (or shorter) sweep restores each
+member from its own member_XX/checkpoints, stacks the states and goes on, ending where an
+uninterrupted sweep ends. The members of a group must be at one step (ConfigError naming
+them otherwise); no checkpoint is written while any member of the group is inside a streak
+of skipped steps, so they stay together. When a member's loss is non-finite for
+config.max_skipped consecutive steps, the sweep stops with NonFiniteLossError naming the
+member. A group of one member runs train()'s unvmapped, mesh-sharded step, so it is
+exactly train() of its config; a group of K > 1 runs the vmapped step below. The sweep
+workdir is locked for the whole sweep, and each member folder while its group trains.
 
-Not here (yet): resuming a sweep; stopping on config.max_skipped (a member whose loss goes
-non-finite keeps being skipped, and logged so, while the others train on); evaluation
-during training (task.evaluate runs once per member at the end); splitting the member
-axis over devices; multi-host.
+What it costs and saves in time is measured in benchmarks/bench_sweep.py.
+
+Not here (yet): splitting the member axis over devices (a group of K > 1 runs on one
+device); multi-host sweeps; resuming a group whose members stopped at different steps
+(a sweep killed between two members' saves) without moving checkpoints by hand.
 """
 
 from __future__ import annotations
@@ -60,9 +67,7 @@ import contextlib
 import dataclasses
 import json
 import tempfile
-import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -73,18 +78,22 @@ from flax import nnx
 from hmapjax import ckpt
 from hmapjax.train.config import ConfigError, apply_overrides, to_flat_dict
 from hmapjax.train.loop import (
+    Member,
+    Stepper,
     check_workdir,
-    jsonable,
     lock_workdir,
+    prepare_single,
     resolve_config,
+    restore_members,
+    run_members,
     state_maker,
 )
 from hmapjax.train.steps import TrainState, make_optimizer, make_train_step, step_keys
 from hmapjax.train.tasks import get_task
 
 __all__ = ["VMAPPABLE_KEYS", "SweepResult", "member_configs", "group_members", "stack_states",
-           "unstack_states", "init_members", "make_member_step", "make_sweep_step",
-           "run_sweep"]
+           "unstack_states", "init_members", "member_makers", "make_member_step",
+           "make_sweep_step", "run_sweep"]
 
 VMAPPABLE_KEYS = ("optimizer.learning_rate", "optimizer.weight_decay", "seed")
 
@@ -172,14 +181,13 @@ def unstack_states(stacked: TrainState) -> list[TrainState]:
     return jax.jit(lambda s: [jax.tree.map(lambda x, i=i: x[i], s) for i in range(k)])(stacked)
 
 
-def init_members(task, configs):
-    """(graphdef, stacked step-0 TrainState, tx, lr_fn) of one group's configs.
-
-    Each member is initialised by the function train() uses, with its own config and
-    optimizer (so its seed and injected hyperparameters are in its state); all of them
-    and the stacking in one compiled program. tx and lr_fn are the first member's: they
-    read the injected hyperparameters from the state, and the fixed keys (those the
-    optimizer compiles in) are equal within a group."""
+def member_makers(task, configs):
+    """(graphdef, [make_state of each member], tx, lr_fn) of one group's configs: each
+    make_state() -> that member's TrainState at step 0, by the function train() uses, with
+    its own config and optimizer (so its seed and injected hyperparameters are in its
+    state). tx and lr_fn are the first member's: they read the injected hyperparameters
+    from the state, and the fixed keys (those the optimizer compiles in) are equal within
+    a group."""
     graphdef, makers, tx0, lr_fn0 = None, [], None, None
     for k, config in enumerate(configs):
         tx, lr_fn = make_optimizer(config.optimizer, config.steps)
@@ -190,8 +198,15 @@ def init_members(task, configs):
             raise ConfigError(f"sweep member {k} of the group builds another model than its "
                               f"first member (a sweep key reaches the model's structure)")
         makers.append(make_state)
+    return graphdef, makers, tx0, lr_fn0
+
+
+def init_members(task, configs):
+    """(graphdef, stacked step-0 TrainState, tx, lr_fn) of one group's configs
+    (member_makers), all members initialised and stacked in one compiled program."""
+    graphdef, makers, tx, lr_fn = member_makers(task, configs)
     states = jax.jit(lambda: stack_states([make() for make in makers]))()
-    return graphdef, states, tx0, lr_fn0
+    return graphdef, states, tx, lr_fn
 
 
 # -- the step ---------------------------------------------------------------------------------
@@ -260,9 +275,13 @@ class SweepResult:
     states: list[TrainState]    # each member's final state
     graphdefs: list             # nnx.merge(graphdefs[k], states[k].params, states[k].rest)
     logs: list[list[dict]]      # each member's log records (as train()'s log.jsonl lines)
-    evals: list[dict | None]    # each member's task.evaluate at the end (None: not run)
+    evals: list[dict | None]    # each member's last task.evaluate, at the end (None: not run)
     groups: list[list[int]]     # member indices of each compiled group
     traces: list[int]           # traces of each group's sweep step (1 each when all is well)
+    eval_logs: list[list[dict]] = dataclasses.field(default_factory=list)
+    #                             each member's {"step", "eval"} records (as in log.jsonl)
+    start_steps: list[int] = dataclasses.field(default_factory=list)
+    #                             the step each member started (resumed) from
 
     @property
     def compiles(self) -> int:
@@ -273,114 +292,70 @@ class SweepResult:
         return nnx.merge(self.graphdefs[k], self.states[k].params, self.states[k].rest)
 
 
-def _records(host: list[dict], done: int, skipped_total, steps_per_s: float) -> list[dict]:
-    """Per member, one log record of the interval's metrics (host: one dict of (K,) arrays
-    per step): means over the applied steps (a skipped step's loss is NaN), the skipped
-    count, the last lr; the same keys as the train loop's lines."""
-    vals = {k: np.stack([np.asarray(m[k], np.float64) for m in host]) for k in host[0]}
+def _members(stack, workdir, configs, idx) -> list[Member]:
+    """The loop's Members of the sweep members idx: with a workdir, each in
+    workdir/member_{i:02d}/, locked, its config checked against (and written to) the
+    folder's config.json as train() does, its Checkpoints open."""
     out = []
-    for k in range(len(skipped_total)):
-        rec: dict[str, Any] = {"step": done}
-        for name, v in vals.items():
-            col = v[:, k]
-            if name == "skipped":
-                rec[name] = int(col.sum())
-            elif name == "lr":
-                rec[name] = jsonable(col[-1])
-            else:
-                ok = np.isfinite(col)
-                rec[name] = jsonable(col[ok].mean()) if ok.any() else None
-        rec["skipped_total"] = int(skipped_total[k])
-        rec["steps_per_s"] = round(steps_per_s, 2)
-        out.append(rec)
-    return out
-
-
-def _member_dirs(stack, workdir, configs, idx):
-    """(log files, Checkpoints) of the members idx under workdir (None, None without one);
-    a member dir holding another config's run is refused (train()'s check), and so is one
-    holding checkpoints (sweeps do not resume)."""
-    if workdir is None:
-        return [None] * len(idx), [None] * len(idx)
-    logs, ckpts = [], []
     for i, config in zip(idx, configs, strict=True):
+        if workdir is None:
+            out.append(Member(config, label=f"sweep member {i}"))
+            continue
         d = Path(workdir) / f"member_{i:02d}"
         d.mkdir(parents=True, exist_ok=True)
+        stack.enter_context(lock_workdir(d))
         c = stack.enter_context(ckpt.Checkpoints(d / "checkpoints", keep=config.keep,
                                                  best_metric=config.best_metric or None,
                                                  best_mode=config.best_mode))
         check_workdir(config, d, c)
-        if c.latest_step() is not None:
-            raise ConfigError(f"{d} holds checkpoints (step {c.latest_step()}); run_sweep "
-                              f"does not resume: continue it with `hmapjax train --workdir "
-                              f"{d}`, or delete it")
-        ckpts.append(c)
-        logs.append(stack.enter_context(open(d / "log.jsonl", "w")))
-    return logs, ckpts
+        out.append(Member(config, d, c, label=f"sweep member {i} ({d})"))
+    return out
 
 
 def _run_group(configs, idx, task, workdir, evaluate, batches, desc):
-    from tqdm import tqdm
-
-    config = configs[0]
-    graphdef, states, tx, lr_fn = init_members(task, configs)
-    seeds = jnp.asarray(np.asarray([c.seed for c in configs], np.int32))
-    sweep_step = make_sweep_step(graphdef, tx, task, config, lr_fn, batches)
-    traces = 0
-
-    def counted(states, seeds):
-        nonlocal traces
-        traces += 1
-        return sweep_step(states, seeds)
-
-    step_fn = jax.jit(counted, donate_argnums=0)
-    logs: list[list[dict]] = [[] for _ in configs]
+    """(graphdef, final member states, LoopOut, start step) of one group, trained by the
+    loop body train() runs: train()'s own step for one member, the vmapped step for more."""
+    evaluate_fn = getattr(task, "evaluate", None) if evaluate else None
     with contextlib.ExitStack() as stack:
-        files, ckpts = _member_dirs(stack, workdir, configs, idx)
-        bar = stack.enter_context(tqdm(total=config.steps, desc=desc, dynamic_ncols=True,
-                                       disable=not config.progress))
-        pending, t_last, s_last = [], time.perf_counter(), 0
-        for s in range(config.steps):
-            with jax.transfer_guard("disallow"):  # the step runs on device alone
-                states, metrics = step_fn(states, seeds)
-            pending.append(metrics)
-            bar.update(1)
-            done = s + 1
-            if done % config.log_every == 0 or done == config.steps:
-                host, skipped = jax.device_get((pending, states.skipped))
-                now = time.perf_counter()
-                records = _records(host, done, skipped, (done - s_last) / max(now - t_last, 1e-9))
-                pending, t_last, s_last = [], now, done
-                for k, rec in enumerate(records):
-                    logs[k].append(rec)
-                    if files[k] is not None:
-                        files[k].write(json.dumps(rec) + "\n")
-                        files[k].flush()
-                losses = [r["loss"] for r in records if r.get("loss") is not None]
-                bar.set_postfix(best_loss=min(losses) if losses else None, refresh=False)
-        finals = unstack_states(states)
-        evals: list[dict | None] = [None] * len(configs)
-        for k, (c, st) in enumerate(zip(configs, finals, strict=True)):
-            if evaluate and callable(getattr(task, "evaluate", None)):
-                evals[k] = {n: float(v) for n, v in task.evaluate(
-                    nnx.merge(graphdef, st.params, st.rest), c).items()}
-                if files[k] is not None:
-                    files[k].write(json.dumps({"step": c.steps, "eval": {
-                        n: jsonable(v) for n, v in evals[k].items()}}) + "\n")
-            if ckpts[k] is not None:
-                metrics = evals[k] if evals[k] and (not c.best_metric
-                                                    or c.best_metric in evals[k]) else None
-                ckpts[k].save(c.steps, st, metrics=metrics, config=json.loads(c.to_json()))
-    return graphdef, finals, logs, evals, traces
+        members = _members(stack, workdir, configs, idx)
+        if len(configs) == 1:
+            tx, lr_fn = make_optimizer(configs[0].optimizer, configs[0].steps)
+            graphdef, states, start, stepper = prepare_single(members[0], task, tx, lr_fn,
+                                                              lead=True)
+        else:
+            graphdef, makers, tx, lr_fn = member_makers(task, configs)
+            start, restored = restore_members(members, makers, None, lead=True)
+            if restored is None:
+                states = jax.jit(lambda: stack_states([make() for make in makers]))()
+            else:
+                states = jax.jit(stack_states)(restored)
+            seeds = jnp.asarray(np.asarray([c.seed for c in configs], np.int32))
+            sweep_step = make_sweep_step(graphdef, tx, task, configs[0], lr_fn, batches)
+            traces = 0
+
+            def counted(states, seeds):
+                nonlocal traces
+                traces += 1
+                return sweep_step(states, seeds)
+
+            step_fn = jax.jit(counted, donate_argnums=0)
+            stepper = Stepper(step=lambda st: step_fn(st, seeds), split=unstack_states,
+                              traces=lambda: traces)
+        out = run_members(members, task, evaluate_fn, graphdef, states, start, stepper,
+                          lead=True, desc=desc)
+        finals = stepper.split(out.state)
+    return graphdef, finals, out, start
 
 
 def run_sweep(base_config, members: list[dict], workdir=None, steps: int | None = None, *,
               evaluate: bool = True, batches: str | None = None) -> SweepResult:
     """Train every member of the sweep: one vmapped program per group (group_members), a
     tqdm bar per group. `steps` overrides config.steps for all members. With `workdir`,
-    member i's config.json, log.jsonl and final checkpoint go to workdir/member_{i:02d}/.
-    `evaluate`: run the task's evaluate (if any) on each final model. `batches`: see
-    make_sweep_step."""
+    member i's config.json, log.jsonl, event file and checkpoints go to
+    workdir/member_{i:02d}/, and a workdir holding an earlier run of the sweep resumes it
+    (module docstring). `evaluate`: run the task's evaluate (if any) on each member every
+    config.eval_every steps and at each checkpoint, as train() does (False: never).
+    `batches`: see make_sweep_step."""
     configs = member_configs(base_config, members, steps)
     if not configs:
         raise ConfigError("the sweep has no members")
@@ -388,7 +363,7 @@ def run_sweep(base_config, members: list[dict], workdir=None, steps: int | None 
     n = len(configs)
     result = SweepResult(configs=configs, states=[None] * n, graphdefs=[None] * n,
                          logs=[[] for _ in range(n)], evals=[None] * n, groups=groups,
-                         traces=[])
+                         traces=[], eval_logs=[[] for _ in range(n)], start_steps=[0] * n)
     with contextlib.ExitStack() as stack:
         if workdir is not None:
             Path(workdir).mkdir(parents=True, exist_ok=True)
@@ -402,10 +377,12 @@ def run_sweep(base_config, members: list[dict], workdir=None, steps: int | None 
             if callable(getattr(task, "prepare", None)):
                 task.prepare(cfgs[0], prep)
             desc = f"sweep {cfgs[0].task} {g + 1}/{len(groups)} (K={len(idx)})"
-            graphdef, finals, logs, evals, traces = _run_group(cfgs, idx, task, workdir,
-                                                               evaluate, batches, desc)
-            result.traces.append(traces)
+            graphdef, finals, out, start = _run_group(cfgs, idx, task, workdir, evaluate,
+                                                      batches, desc)
+            result.traces.append(out.traces)
             for k, i in enumerate(idx):
                 result.states[i], result.graphdefs[i] = finals[k], graphdef
-                result.logs[i], result.evals[i] = logs[k], evals[k]
+                result.logs[i], result.eval_logs[i] = out.logs[k], out.evals[k]
+                result.evals[i] = out.evals[k][-1]["eval"] if out.evals[k] else None
+                result.start_steps[i] = start
     return result
