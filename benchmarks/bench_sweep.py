@@ -33,6 +33,12 @@ windows, ms per window, beside the paper's 3 ms (table 4, GTX 1080 Ti), for each
 benchmarked and for the paper-scale PG-2-2048+D (S=128, w=32).
 Goal: the one-program sweep >= 2x faster than one after another on a 2-core CPU. Nothing
 here asserts times.
+
+Measured (2-core CPU shared with other runs): the win is the compile, paid once instead of
+K times, and the per-step overhead; the arithmetic is the same. 8 toy MLPs: 8x faster per
+step than one after another (overhead-bound); 8 PG models, 3 ms to 0.5 s per member-step:
+about 1-1.2x (compute-bound). An accelerator, which one small model leaves mostly idle, is
+where the vmap should pay most (not measured here).
 """
 
 from __future__ import annotations
