@@ -19,14 +19,17 @@ cut back to that step), so the curves read as one run.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import os
 import warnings
 from pathlib import Path
 
 __all__ = ["MetricWriter"]
 
 _warned_missing = False
+_files = itertools.count()
 
 
 def _summary_writer(workdir: Path, start_step: int):
@@ -41,7 +44,10 @@ def _summary_writer(workdir: Path, start_step: int):
                           "(pip install 'hmapjax[tb]'); writing log.jsonl only",
                           stacklevel=3)
         return None
-    return SummaryWriter(logdir=str(workdir), purge_step=start_step or None, flush_secs=10)
+    # tensorboardX names the file by the second and opens it with 'wb': a run resumed within
+    # the same second would empty its predecessor's file, so the name also gets pid and count
+    return SummaryWriter(logdir=str(workdir), purge_step=start_step or None, flush_secs=10,
+                         filename_suffix=f".{os.getpid()}.{next(_files)}")
 
 
 def _flat_numbers(scalars: dict, prefix: str = ""):
