@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import tempfile
 from pathlib import Path
@@ -175,10 +176,15 @@ def stack_states(states: list[TrainState]) -> TrainState:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _unstack(stacked, k: int):
+    return [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(k)]
+
+
 def unstack_states(stacked: TrainState) -> list[TrainState]:
-    """The inverse of stack_states: one TrainState per member (one compiled program)."""
-    k = jax.tree.leaves(stacked)[0].shape[0]
-    return jax.jit(lambda s: [jax.tree.map(lambda x, i=i: x[i], s) for i in range(k)])(stacked)
+    """The inverse of stack_states: one TrainState per member (one compiled program, kept
+    for the next call: the loop splits the states at every evaluation and checkpoint)."""
+    return _unstack(stacked, jax.tree.leaves(stacked)[0].shape[0])
 
 
 def member_makers(task, configs):
