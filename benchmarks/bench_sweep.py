@@ -38,7 +38,10 @@ Measured (2-core CPU shared with other runs): the win is the compile, paid once 
 K times, and the per-step overhead; the arithmetic is the same. 8 toy MLPs: 8x faster per
 step than one after another (overhead-bound); 8 PG models, 3 ms to 0.5 s per member-step:
 about 1-1.2x (compute-bound). An accelerator, which one small model leaves mostly idle, is
-where the vmap should pay most (not measured here).
+where the vmap should pay most (not measured here). Drawing the batches: on this CPU, K=8
+simulated PG batches vmapped took 1.3-1.5x as long as mapped (8 x 0.5 M threefry normals:
+156 ms as one (8, n) array, 102 ms as 8 arrays: the working set outgrows the caches),
+hence the CPU default 'map'.
 """
 
 from __future__ import annotations

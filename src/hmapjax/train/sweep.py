@@ -253,10 +253,9 @@ def make_sweep_step(graphdef, tx, task, config, lr_fn=None, batches: str | None 
     The update (forward, backward, optimizer) is vmapped. batches: how the K members'
     batches are drawn, "vmap" (one K-times-larger program) or "map" (jax.lax.map: one
     member after another, inside the same program); default "map" on CPU, else "vmap".
-    On this 2-core CPU, drawing K=8 simulated PG batches vmapped took 1.3-1.5x as long
-    as mapped (e.g. 8 x 0.5 M threefry normals: 156 ms as one (8, n) array, 102 ms as 8
-    arrays: the working set outgrows the caches), while an accelerator is filled by the
-    larger program. Both give each member exactly its own batch."""
+    On a CPU the K-times-larger batch outgrows the caches (benchmarks/bench_sweep.py's
+    docstring has the measured cost), while an accelerator is filled by the larger
+    program. Both give each member exactly its own batch."""
     make_batch, update = _member_parts(graphdef, tx, task, config, lr_fn)
     batches = batches or ("map" if jax.default_backend() == "cpu" else "vmap")
     if batches == "vmap":
