@@ -73,13 +73,10 @@ def analyse(run, dataset, split="val", obj_id=None, max_windows=None, seed=0):
         (f"PG ({u}, {c:g} cells)", "pg-ransac",
          replace(est.config, pg_unsnapped=u, pg_snap_cells=c)) for u, c in VARIANTS]
     for name, method, config in runs:
-        parts = be.run_chunked(jax.random.PRNGKey(seed), hm, A, win.K, model.corners, method,
-                               config=config, **est.nets(obj_id, method))
-        cat = {k: np.concatenate([p[k] for p in parts])[:len(win.ids)] for k in ("R", "t", "ok")}
-        sel = {k: np.concatenate([p["selection"][k] for p in parts])[:len(win.ids)]
-               for k in ("uv", "valid")}
-        pool = {k: np.concatenate([p["pool"][k] for p in parts])[:len(win.ids)]
-                for k in ("uv", "valid")}
+        cat = be.run_methods_chunked(jax.random.PRNGKey(seed), hm, A, win.K, model.corners,
+                                     [method], config=config,
+                                     **est.nets(obj_id, method))[method]
+        sel, pool = cat["selection"], cat["pool"]
         s = pose_scores(cat["R"], cat["t"], cat["ok"], win, mesh)
         err = np.linalg.norm(sel["uv"] - gt, axis=-1)  # (W,8)
         right = inside & (err <= FPS_RADIUS_PX)

@@ -89,10 +89,14 @@ def paired(out: Path, data: Path, obj_id: int) -> str:
     """raw vs canonical per val window: DeepHMap's RANSAC at 2-D(-S) 5 px and ADD-S 0.1 d,
     the canonical - raw difference with its 95% paired-bootstrap interval (the same
     windows, the same evaluation as the runs' logs)."""
+    import jax
+    import jax.numpy as jnp
+
     from hmapjax import bop, metrics
+    from hmapjax.pipeline import backend as be
     from hmapjax.pipeline import evaluate as ev
     from hmapjax.pipeline.estimator import Estimator
-    from hmapjax.pipeline.stage1 import merged_heatmaps
+    from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 
     model = bop.load_models(data / "models", [obj_id])[obj_id]
     right = {}
@@ -102,8 +106,10 @@ def paired(out: Path, data: Path, obj_id: int) -> str:
         win = ev.oracle_windows(data, obj_id, "val", size=s1.size)
         hm = merged_heatmaps(s1.net.graphdef, s1.net.state, win.images, s1.n_patches,
                              s1.net.config.patch_size, s1.mode)
-        r = ev.deephmap_ransac(hm, win, model.corners)
-        sc = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)
+        hm, A = to_backend_size(hm, jnp.asarray(win.A, jnp.float32))
+        r = be.run_methods_chunked(jax.random.PRNGKey(0), hm, A, win.K, model.corners,
+                                   ["deephmap"])["deephmap"]  # as the runs' logs
+        sc = ev.pose_scores(r["R"], r["t"], r["ok"], win, model)
         right[mode] = {"2-D(-S) 5 px": sc["proj2d_px"] < 5.0,
                        "ADD-S 0.1 d": sc["add_mm"] < 0.1 * model.diameter}
     parts = []

@@ -245,3 +245,46 @@ def test_an_unsnapped_pg_channel_falls_back_to_the_global_max(windows, nets):
     assert sel["max"]["valid"].all() and mx["valid"].all()  # every target peak is > 0.1
     np.testing.assert_allclose(sel["max"]["uv"][unsnapped], mx["uv"][unsnapped])
     np.testing.assert_allclose(sel["max"]["uv"][~unsnapped], sel["mask"]["uv"][~unsnapped])
+
+
+def _assert_same(a, b, where=""):
+    assert set(a) == set(b), where
+    for k in a:
+        if isinstance(a[k], dict):
+            _assert_same(a[k], b[k], f"{where}/{k}")
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{where}/{k}")
+
+
+def test_one_pass_of_every_method_is_each_method_alone_and_compiles_once(windows, nets):
+    """run_methods shares a grouping's selection and pool among its scorers: the same
+    arrays as each method run alone (the same key per window whatever the method), one
+    compiled selection + pool per grouping and one program per jnp scorer (both groupings'
+    CorrNet scoring share one: the fixture's corrnet and corrnet_nocc are one net), none
+    on a second pass; the chunked pass is the per-chunk passes concatenated."""
+    k = jax.random.PRNGKey(3)
+    w = {n: windows[n][:2] for n in ("hm", "A", "K")}  # a batch shape no other test runs
+    args = (w["hm"], w["A"], w["K"], windows["corners"])
+    sizes = (be._pool._cache_size(), be._score._cache_size())
+    times = {}
+    together = be.run_methods(k, *args, list(be.METHODS), **nets, times=times)
+    assert (be._pool._cache_size() - sizes[0], be._score._cache_size() - sizes[1]) == (2, 2)
+    assert set(times) == set(be.METHODS) and all(v > 0 for v in times.values())
+    for m in be.METHODS:
+        _assert_same(together[m], be.run_backend(k, *args, m, **nets), m)
+    assert (be._pool._cache_size() - sizes[0], be._score._cache_size() - sizes[1]) == (2, 2)
+    # methods of a grouping share its arrays; an unknown name fails before any work
+    assert together["deephmap"]["pool"] is together["max-corrnet"]["pool"]
+    with pytest.raises(ValueError, match="unknown method 'pg'"):
+        be.run_methods(k, *args, ["deephmap", "pg"], **nets)
+
+    hm, A, Kc = windows["hm"], windows["A"], windows["K"]
+    chunked = be.run_methods_chunked(k, hm, A, Kc, windows["corners"], ["deephmap", "max-dlt"],
+                                     chunk=2)
+    first = be.run_methods(jax.random.fold_in(k, 0), hm[:2], A[:2], Kc[:2],
+                           windows["corners"], ["deephmap", "max-dlt"])
+    last = be.run_methods(jax.random.fold_in(k, 2), hm[[2, 2]], A[[2, 2]], Kc[[2, 2]],
+                          windows["corners"], ["deephmap", "max-dlt"])
+    for m in ("deephmap", "max-dlt"):
+        _assert_same(chunked[m], jax.tree.map(lambda a, b: np.concatenate([a, b[:1]]),
+                                              first[m], last[m]), m)

@@ -1,19 +1,25 @@
-"""Heatmap evaluation and the DeepHMap baselines on oracle windows of lmo-tiny.
+"""Heatmap evaluation and the DeepHMap baselines on oracle windows of lmo-tiny, through
+the one back-end (pipeline.backend) as stage-1 training's evaluation runs them
+(train.heatmap_task.score_windows): max + PnP ("max-dlt" on the peaks alone,
+backend.PEAKS_ONLY) and DeepHMap's max + RANSAC ("deephmap", baselines.RANSAC_DEFINITION).
 
 With the target heatmaps themselves (an upper bound that checks the plumbing: windows,
 window <-> image maps, peaks, PnP, metrics) every pose must be right; damaged heatmaps
 must fail the way each baseline is known to: max + PnP needs 6 peaks and follows an
-outlier peak, DeepHMap's max + RANSAC (the harness's, baselines.RANSAC_DEFINITION) does
-not.
+outlier peak, RANSAC does not.
 """
 
+import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from hmapjax import bop
 from hmapjax.data.heatmaps import corner_heatmaps
+from hmapjax.pipeline import backend as be
 from hmapjax.pipeline import evaluate as ev
+from hmapjax.pipeline.stage1 import to_backend_size
 
 OBJ, SIZE = 2, 64
 
@@ -27,6 +33,36 @@ def case(lmo_tiny):
 
 def _targets(uv):
     return np.array(corner_heatmaps(jnp.asarray(uv, jnp.float32), size=SIZE)["heatmaps"])
+
+
+def _max_pnp(hm, win, corners):
+    """max + PnP as score_windows runs it: the stage-1 window's own heatmaps."""
+    return be.run_methods_chunked(jax.random.PRNGKey(0), hm, win.A, win.K, corners,
+                                  ["max-dlt"], config=be.PEAKS_ONLY)["max-dlt"]
+
+
+def _ransac(hm, win, corners):
+    """DeepHMap's max + RANSAC as score_windows (and the harness) run it: resized first."""
+    hm, A = to_backend_size(jnp.asarray(hm), jnp.asarray(win.A, jnp.float32))
+    return be.run_methods_chunked(jax.random.PRNGKey(0), hm, A, win.K, corners,
+                                  ["deephmap"])["deephmap"]
+
+
+def _opencv_iterative(r, win, corners):
+    """OpenCV's ITERATIVE PnP on the peaks max + PnP posed (its pool: one slot a channel,
+    the valid ones): R, t (NaN where OpenCV fails or < 6 peaks), an independent check."""
+    R_cv, t_cv = np.full_like(win.R, np.nan), np.full_like(win.t, np.nan)
+    uv, valid = r["pool"]["uv_image"], r["pool"]["valid"]
+    assert uv.shape[1] == 8 and np.array_equal(r["pool"]["corner"][0], np.arange(8))
+    for i in range(len(uv)):
+        m = valid[i]
+        if m.sum() >= 6:
+            ok, rvec, tvec = cv2.solvePnP(np.asarray(corners, np.float64)[m],
+                                          uv[i][m].astype(np.float64), win.K[i], None,
+                                          flags=cv2.SOLVEPNP_ITERATIVE)
+            if ok:
+                R_cv[i], t_cv[i] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
+    return R_cv, t_cv
 
 
 def test_oracle_windows_hold_the_gt_corners(case, lmo_tiny):
@@ -48,15 +84,20 @@ def test_target_heatmaps_give_exact_poses(case):
     hm = _targets(win.uv)
     err = ev.peak_errors(hm, win, SIZE)
     assert np.nanmax(err) <= np.sqrt(0.5) + 1e-6  # the peak is the nearest pixel
-    r = ev.max_pnp(hm, win, model.corners)
+    r = _max_pnp(hm, win, model.corners)
     inside = np.all((win.uv >= -0.5) & (win.uv < SIZE - 0.5), -1).sum(-1) >= 6
-    s = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)
+    s = ev.pose_scores(r["R"], r["t"], r["ok"], win, model)
     assert np.all(s["proj2d_px"][inside] < 2.0)
+    # the peaks posed are each channel's global max (NumPy's argmax, raster order)
+    flat = hm.reshape(len(hm), -1, 8).argmax(1)
+    np.testing.assert_array_equal(r["selection"]["uv"], np.stack([flat % SIZE, flat // SIZE], -1))
     # geometry.solve_pnp and OpenCV ITERATIVE agree on the same 8 points.
-    ok = inside & np.isfinite(r["t_cv"][:, 0])
-    np.testing.assert_allclose(r["t"][ok], r["t_cv"][ok], atol=2.0)
-    rs = ev.deephmap_ransac(hm, win, model.corners)
-    s2 = ev.pose_scores(rs["R"], rs["t"], rs["valid"], win, model)
+    R_cv, t_cv = _opencv_iterative(r, win, model.corners)
+    ok = inside & np.isfinite(t_cv[:, 0])
+    assert ok.sum() >= 3
+    np.testing.assert_allclose(r["t"][ok], t_cv[ok], atol=2.0)
+    rs = _ransac(hm, win, model.corners)
+    s2 = ev.pose_scores(rs["R"], rs["t"], rs["ok"], win, model)
     assert s2["acc_proj2d_5px"] >= np.mean(inside)
 
 
@@ -65,18 +106,18 @@ def test_baselines_fail_as_expected_on_damaged_heatmaps(case):
     uv = win.uv.copy()
     uv[:, 3] += 25.0  # one corner's peak in a wrong place (a false projection selection)
     hm = _targets(uv)
-    bad = ev.pose_scores(*_unpack(ev.max_pnp(hm, win, model.corners)), win, model)
-    good = ev.pose_scores(*_unpack(ev.deephmap_ransac(hm, win, model.corners)), win, model)
+    bad = ev.pose_scores(*_unpack(_max_pnp(hm, win, model.corners)), win, model)
+    good = ev.pose_scores(*_unpack(_ransac(hm, win, model.corners)), win, model)
     assert np.median(good["proj2d_px"]) < np.median(bad["proj2d_px"])
     blank = _targets(win.uv)
     blank[..., :3] = 0.0  # three occluded corners: 5 peaks are too few for max + PnP
-    r = ev.max_pnp(blank, win, model.corners)
-    assert not np.any(r["valid"]) and np.all(np.isfinite(r["R"]))
-    assert ev.pose_scores(r["R"], r["t"], r["valid"], win, model)["acc_proj2d_5px"] == 0.0
+    r = _max_pnp(blank, win, model.corners)
+    assert not np.any(r["ok"]) and np.all(np.isfinite(r["R"]))
+    assert ev.pose_scores(r["R"], r["t"], r["ok"], win, model)["acc_proj2d_5px"] == 0.0
 
 
 def _unpack(r):
-    return r["R"], r["t"], r["valid"]
+    return r["R"], r["t"], r["ok"]
 
 
 def test_unknown_or_absent_object_is_a_clear_error(lmo_tiny):

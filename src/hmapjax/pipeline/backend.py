@@ -9,13 +9,17 @@ pool -> scoring -> pose (paper fig. 1, sec. 3.2-3.4), over a batch of windows.
               "corrnet"  CorrNet's weights, weighted PnP on the top-weighted ones (sec. 3.3)
 
 Every (grouping, scoring) pair is a method; METHODS names the ones the paper compares.
-`backend_fn(grouping, scoring, ...)` returns a jitted function of a whole batch of windows
-(vmapped inside: one compile per batch shape, no host round-trip); "ransac" is the one
-scorer that is not jnp (OpenCV), so the jitted part returns the pool and `run_backend`
-finishes on the host. The jnp scorers pose in the image's frame (the pool's window
-pixels mapped through A^-1, the image's K); RANSAC (baselines.RANSAC_DEFINITION) poses
-the window pixels with the window's camera A @ K, its threshold in window pixels: the
-same pose either way, and a window's scale does not change the threshold.
+`run_methods(key, heatmaps, A, K, corners, methods, ...)` runs any set of them in one pass
+over a batch of windows: each grouping's selection and hypothesis pool is computed once
+(one jitted, vmapped program per grouping and batch shape, no host round-trip) and every
+scorer of that grouping runs on the same pool (one jitted program per jnp scorer and batch
+shape); "ransac" is the one scorer that is not jnp (OpenCV), so it finishes on the host.
+`run_backend` is the one-method case, `run_methods_chunked` the same over any number of
+windows in fixed-size chunks (the harness's). The jnp scorers pose in the image's frame
+(the pool's window pixels mapped through A^-1, the image's K); RANSAC
+(baselines.RANSAC_DEFINITION) poses the window pixels with the window's camera A @ K, its
+threshold in window pixels: the same pose either way, and a window's scale does not change
+the threshold.
 
 Windows are BACKEND_SIZE (128) px, the paper's: radii and thresholds are in those pixels
 (pipeline.stage1.to_backend_size resizes a smaller stage-1 output).
@@ -29,6 +33,7 @@ A pose that fails is reported as no pose (never scored as a pose of the object).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
@@ -97,6 +102,13 @@ class BackendConfig:
     solver: str = "eigh"
     pg_snap_cells: float = grouping_lib.SNAP_CELLS
     pg_unsnapped: str = "max"
+
+
+PEAKS_ONLY = BackendConfig(n_per_channel=1)
+"""The config of "max + PnP" (stage-1 training's evaluation, train.heatmap_task): with it,
+"max-dlt" poses the selected peaks alone (a pool of one slot per channel, the peak), the
+DLT + refinement on the channels above peak_threshold, at least 6 of them. Radii play no
+part, so it also runs on heatmaps of a stage-1 window's own size."""
 
 
 @struct.dataclass
@@ -198,80 +210,164 @@ def _score_jnp(scoring, net, c, corr, K, box):
     return R, t, ok, w
 
 
-@partial(jax.jit, static_argnames=("grouping", "scoring", "config"))
-def _backend(key, heatmaps, A, K, corners, grouping, scoring, config, pg, net):
+def _box(corners):
+    return {"centre": 0.5 * (corners[:, 0] + corners[:, 7]),
+            "scale": 0.5 * jnp.linalg.norm(corners[:, 7] - corners[:, 0], axis=-1)}
+
+
+@partial(jax.jit, static_argnames=("grouping", "config"))
+def _pool(key, heatmaps, A, corners, grouping, config, pg):
+    """One grouping's selection and hypothesis pool (as correspondences) of a batch of
+    windows: the part every scorer of that grouping shares. Window i's pool is sampled with
+    jax.random.split(key, W)[i], whatever the grouping or scorer."""
     W = heatmaps.shape[0]
     sel = _select(grouping, pg, heatmaps, config)
     pool = jax.vmap(lambda k, h, p, v: hypotheses.hypothesis_pool(
         k, h, p, config.radius, config.n_per_channel, config.threshold, peak_valid=v))(
             jax.random.split(key, W), heatmaps, sel["uv"], sel["valid"])
-    corr = hypotheses.pool_correspondences(pool, A, corners)
-    box = {"centre": 0.5 * (corners[:, 0] + corners[:, 7]),
-           "scale": 0.5 * jnp.linalg.norm(corners[:, 7] - corners[:, 0], axis=-1)}
-    out = {"selection": sel, "pool": corr}
-    if scoring != "ransac":
-        R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, box)
-        ok = ok & plausible_pose(R, t, A, K, corners, heatmaps.shape[1])
-        out.update(R=R, t=t, ok=ok)
-        if w:
-            out["weights"] = w[0]
+    return {"selection": sel, "pool": hypotheses.pool_correspondences(pool, A, corners)}
+
+
+@partial(jax.jit, static_argnames=("scoring", "config", "size"))
+def _score(corr, A, K, corners, scoring, config, size, net):
+    """A jnp scorer ("dlt" or "corrnet", whose net says which CorrNet) on a pool:
+    R, t, ok (& plausible_pose) and CorrNet's weights."""
+    R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, _box(corners))
+    out = {"R": R, "t": t, "ok": ok & plausible_pose(R, t, A, K, corners, size)}
+    if w:
+        out["weights"] = w[0]
     return out
 
 
-def run_backend(key, heatmaps, A, K, corners, method: str, *, pg: Net | None = None,
+def _needs(methods, nets: dict) -> list[str]:
+    """The methods checked by name and for the nets they need (nets: pg / corrnet /
+    corrnet_nocc -> Net or None) -> their names, each once, in the order given."""
+    names = list(dict.fromkeys(methods))
+    if not names:
+        raise ValueError("no method to run (methods is empty)")
+    for name in names:
+        m = check_method(name)
+        if m.grouping == "pg" and nets["pg"] is None:
+            raise ValueError(f"method {name!r} needs a PG model (pg=)")
+        if m.scoring.startswith("corrnet") and nets[m.scoring] is None:
+            raise ValueError(f"method {name!r} needs a {m.scoring} model ({m.scoring}=)")
+    return names
+
+
+def run_methods(key, heatmaps, A, K, corners, methods, *, pg: Net | None = None,
                 corrnet: Net | None = None, corrnet_nocc: Net | None = None,
-                config: BackendConfig = BackendConfig()) -> dict:
-    """Poses of a batch of windows by one method.
+                config: BackendConfig = BackendConfig(), times: dict | None = None) -> dict:
+    """Poses of a batch of windows by every method of `methods`, in one pass: each
+    grouping the methods use selects and draws its hypothesis pool once (one compiled
+    program per grouping and batch shape), then each method's scorer runs on its
+    grouping's pool (one program per jnp scorer and batch shape, shared by both groupings;
+    RANSAC on the host). Every window's pool is drawn with the same key whatever the
+    method (jax.random.split(key, W)), so a method's output is the one it gives alone.
 
-    key: a jax.random key (the pool's sampling); heatmaps (W,S,S,8) merged stage-1
+    key: a jax.random key (the pools' sampling); heatmaps (W,S,S,8) merged stage-1
     heatmaps of BACKEND_SIZE windows; A (W,3,3) image -> window maps; K (W,3,3) the
-    images' cameras; corners (W,8,3) or (8,3) the objects' box corners (mm). pg / corrnet
-    / corrnet_nocc: the learned stages the method needs (Net). -> dict of numpy arrays:
-    R (W,3,3), t (W,3), ok (W,) bool, selection {uv (W,8,2) window px, valid, score}
-    (+ probs for PG), pool (uv_image, xyz, valid, confidence, ...), weights (CorrNet).
+    images' cameras; corners (W,8,3) or (8,3) the objects' box corners (mm); methods:
+    names in METHODS. pg / corrnet / corrnet_nocc: the learned stages the methods need
+    (Net). times: a dict to add each method's milliseconds to (its grouping's selection
+    and pool + its scorer, each timed to completion: what the method costs alone; parts
+    are then waited for one by one), or None (nothing waits). -> {method: dict of numpy
+    arrays}: R (W,3,3), t (W,3), ok (W,) bool, selection {uv (W,8,2) window px, valid,
+    score} (+ probs for PG), pool (uv_image, xyz, valid, confidence, ...), weights
+    (CorrNet). Methods of one grouping share its selection and pool arrays.
     """
-    m = check_method(method)
-    needed = {"pg": pg, "corrnet": corrnet, "corrnet_nocc": corrnet_nocc}
-    if m.grouping == "pg" and pg is None:
-        raise ValueError(f"method {method!r} needs a PG model (pg=)")
-    net = needed.get(m.scoring)
-    if m.scoring.startswith("corrnet") and net is None:
-        raise ValueError(f"method {method!r} needs a {m.scoring} model ({m.scoring}=)")
+    nets = {"pg": pg, "corrnet": corrnet, "corrnet_nocc": corrnet_nocc}
+    names = _needs(methods, nets)
     heatmaps = jnp.asarray(heatmaps, jnp.float32)
-    corners = jnp.broadcast_to(jnp.asarray(corners, jnp.float32),
-                               (heatmaps.shape[0], 8, 3))
-    out = jax.device_get(_backend(key, heatmaps, jnp.asarray(A, jnp.float32),
-                                  jnp.asarray(K, jnp.float32), corners, m.grouping,
-                                  m.scoring if m.scoring in ("ransac", "dlt") else "corrnet",
-                                  config, pg if m.grouping == "pg" else None, net))
-    if m.scoring == "ransac":  # baselines.RANSAC_DEFINITION: window px, the window's K
-        p = out["pool"]
-        R, t, ok, _ = ransac_pnp(p["uv"], p["xyz"], p["valid"],
-                                 np.asarray(A, np.float64) @ np.asarray(K, np.float64))
-        ok = ok & np.asarray(_plausible(R, t, A, K, corners, heatmaps.shape[1]))
-        out.update(R=R, t=t, ok=ok)
+    W, size = heatmaps.shape[0], heatmaps.shape[1]
+    corners = jnp.broadcast_to(jnp.asarray(corners, jnp.float32), (W, 8, 3))
+    A_j, K_j = jnp.asarray(A, jnp.float32), jnp.asarray(K, jnp.float32)
+    clock = _Clock(times is not None)
+    shared, ms = {}, {}
+    for g in dict.fromkeys(METHODS[n].grouping for n in names):
+        shared[g], ms[g] = clock(_pool, key, heatmaps, A_j, corners, g, config,
+                                 pg if g == "pg" else None)
+    out = {}
+    for name in names:
+        m = METHODS[name]
+        if m.scoring == "ransac":
+            continue
+        out[name], ms[name] = clock(_score, shared[m.grouping]["pool"], A_j, K_j, corners,
+                                    "dlt" if m.scoring == "dlt" else "corrnet", config, size,
+                                    nets.get(m.scoring))
+    shared, out = jax.device_get((shared, out))
+    for name in names:
+        m = METHODS[name]
+        if m.scoring == "ransac":  # baselines.RANSAC_DEFINITION: window px, the window's K
+            p = shared[m.grouping]["pool"]
+            t0 = time.perf_counter()
+            R, t, ok, _ = ransac_pnp(p["uv"], p["xyz"], p["valid"],
+                                     np.asarray(A, np.float64) @ np.asarray(K, np.float64))
+            ok = ok & np.asarray(_plausible(R, t, A, K, corners, size))
+            out[name], ms[name] = {"R": R, "t": t, "ok": ok}, 1e3 * (time.perf_counter() - t0)
+        out[name] = {**shared[m.grouping], **out[name]}
+        if times is not None:
+            times[name] = times.get(name, 0.0) + ms[m.grouping] + ms[name]
     return out
+
+
+class _Clock:
+    """Calls a jitted function -> (its output, ms to completion when timing, else 0.0
+    without waiting)."""
+
+    def __init__(self, timing: bool):
+        self.timing = timing
+
+    def __call__(self, fn, *args):
+        if not self.timing:
+            return fn(*args), 0.0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        return out, 1e3 * (time.perf_counter() - t0)
+
+
+def run_backend(key, heatmaps, A, K, corners, method: str, **kwargs) -> dict:
+    """Poses of a batch of windows by one method: run_methods' output for [method].
+    kwargs: run_methods' nets, config and times."""
+    return run_methods(key, heatmaps, A, K, corners, [method], **kwargs)[method]
 
 
 _plausible = jax.jit(plausible_pose, static_argnums=5)
 
 CHUNK = 16
-"""Windows per back-end call in run_chunked, the last call padded: every split of every
-dataset runs the same compiled shape (compiling the back-end costs far more than a padded
-chunk)."""
+"""Windows per back-end call in run_methods_chunked, the last call padded: every split of
+every dataset runs the same compiled shape (compiling the back-end costs far more than a
+padded chunk)."""
 
 
-def run_chunked(key, heatmaps, A, K, corners, method: str, chunk: int = CHUNK,
-                **kwargs) -> list[dict]:
-    """run_backend over windows in chunks of `chunk` (the last padded by repeating its last
-    window, so one compiled shape serves all; chunk i's key fold_in(key, first window))
-    -> the list of per-chunk outputs. kwargs: run_backend's nets and config."""
+def run_methods_chunked(key, heatmaps, A, K, corners, methods, chunk: int = CHUNK,
+                        **kwargs) -> dict:
+    """run_methods over windows in chunks of `chunk` (the last padded by repeating its last
+    window, so one compiled shape serves all; chunk i's key fold_in(key, first window)),
+    -> run_methods' {method: outputs} over all W windows (the chunks concatenated; methods
+    of one grouping still share its arrays). kwargs: run_methods' nets, config and times
+    (the padded windows included)."""
     W = len(heatmaps)
+    if W == 0:
+        raise ValueError("no windows to run (heatmaps is empty)")
+    names = list(dict.fromkeys(methods))
     parts = []
     for i in range(0, W, chunk):
         idx = np.minimum(np.arange(i, i + chunk), W - 1)
-        r = run_backend(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
-                        method, **kwargs)
+        r = run_methods(jax.random.fold_in(key, i), heatmaps[idx], A[idx], K[idx], corners,
+                        names, **kwargs)
         n = min(chunk, W - i)
-        parts.append(jax.tree.map(lambda x, n=n: x[:n], r))
-    return parts
+        parts.append(jax.tree.map(lambda x, n=n: x[:n], _by_grouping(r)))
+    cat = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    return {name: {**cat["shared"][METHODS[name].grouping], **cat["own"][name]}
+            for name in names}
+
+
+def _by_grouping(out: dict) -> dict:
+    """run_methods' output as {shared: {grouping: {selection, pool}}, own: {method: the
+    rest}}, so concatenating chunks copies a shared pool once."""
+    shared, own = {}, {}
+    for name, r in out.items():
+        shared.setdefault(METHODS[name].grouping,
+                          {"selection": r["selection"], "pool": r["pool"]})
+        own[name] = {k: v for k, v in r.items() if k not in ("selection", "pool")}
+    return {"shared": shared, "own": own}

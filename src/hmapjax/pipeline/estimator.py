@@ -239,6 +239,8 @@ class Estimator:
         available one). -> {obj_id: {method: {R (3,3), t (3,) mm, score, valid}}, plus
         "timings_ms": {stage: ms}}. score is the mean selected-peak confidence (how sure
         stage 1 and the grouping are); valid False when the pose solve was degenerate.
+        All methods of an object run in one back-end pass (backend.run_methods); a
+        method's timing is its grouping's selection and pool plus its scorer.
         """
         check_image_camera(image, K)
         methods = list(methods or self.available_methods)
@@ -258,16 +260,14 @@ class Estimator:
             hm = jax.block_until_ready(hm)
             times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
             corners = self.models_info[obj_id].corners
-            res = {}
             for m in methods:
-                t1 = time.perf_counter()
-                nets = self.nets(obj_id, m)  # a CorrNet of another box: an error
+                self.nets(obj_id, m)  # a CorrNet of another box: an error
                 be.check_method(m, self.methods_for_object(obj_id))
-                r = be.run_backend(key, hm, A, K[None], corners, m, config=self.config,
-                                   **nets)
-                times[m] = times.get(m, 0.0) + 1e3 * (time.perf_counter() - t1)
-                res[m] = {"R": r["R"][0], "t": r["t"][0], "valid": bool(r["ok"][0]),
-                          "score": float(np.mean(r["selection"]["score"][0]))}
+            r = be.run_methods(key, hm, A, K[None], corners, methods, config=self.config,
+                               times=times, **self.nets(obj_id))
+            res = {m: {"R": r[m]["R"][0], "t": r[m]["t"][0], "valid": bool(r[m]["ok"][0]),
+                       "score": float(np.mean(r[m]["selection"]["score"][0]))}
+                   for m in methods}
             out[obj_id] = res
         out["timings_ms"] = times
         return out

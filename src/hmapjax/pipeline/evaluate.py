@@ -1,7 +1,7 @@
-"""Evaluation of heatmaps on a BOP split: per-channel peak error, and the poses of two
-baselines scored with ADD(-S) and the 2-D projection metric (sec. 4.1): max + PnP (each
-channel's global max, PnP on those 8 points) and DeepHMap's max + RANSAC (`deephmap_ransac`:
-the harness's "deephmap" method, baselines.RANSAC_DEFINITION).
+"""Evaluation of heatmaps on a BOP split: oracle windows, per-channel peak error, and the
+scores of poses with ADD(-S) and the 2-D projection metric (sec. 4.1). The poses come from
+the one back-end, pipeline.backend (e.g. train.heatmap_task's max + PnP and DeepHMap's
+max + RANSAC).
 
 Windows are the oracle ones of DESIGN.md: the square box around the GT bbox_obj
 (data.windows.square_box), so errors measure the heatmaps and the back-end, not a
@@ -20,17 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmapjax import bop, geometry, metrics
-from hmapjax.data.heatmaps import PEAK_THRESHOLD, global_max
-from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box, window_to_image
-from hmapjax.geometry.pnp import REFINE_STEPS
+from hmapjax import bop, metrics
+from hmapjax.data.heatmaps import global_max
+from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.geometry.symmetry import canonical_pose
-from hmapjax.pipeline import backend
-from hmapjax.pipeline.stage1 import to_backend_size
-
-PEAK_MIN_SCORE = PEAK_THRESHOLD  # a channel whose max is below this has no peak (occluded)
-_solve_pnp = jax.jit(geometry.solve_pnp_with_info, static_argnums=(4, 5))
-"""One compiled program (eager, the unrolled solver dispatches hundreds of small ops)."""
 
 
 @dataclass
@@ -104,46 +97,6 @@ def peak_errors(heatmaps, win: Windows, size: int):
     err = np.linalg.norm(uv - win.uv, axis=-1)
     inside = np.all((win.uv >= -0.5) & (win.uv < size - 0.5), axis=-1)
     return np.where(inside, err, np.nan)
-
-
-def max_pnp(heatmaps, win: Windows, corners):
-    """max + PnP: per channel the global max, mapped to the image, then PnP on the
-    channels that have a peak (score >= PEAK_MIN_SCORE). Returns R (W,3,3), t (W,3) from
-    geometry.solve_pnp, valid (W,) and the OpenCV ITERATIVE solution on the same points
-    as a cross-check (R_cv, t_cv; NaN where OpenCV fails or < 6 peaks)."""
-    uv, score = jax.device_get(global_max(heatmaps))
-    uv_img = np.asarray(window_to_image(jnp.asarray(uv), jnp.asarray(win.A, jnp.float32)))
-    w = (score >= PEAK_MIN_SCORE).astype(np.float32)
-    xyz = np.broadcast_to(np.asarray(corners, np.float32), uv.shape[:-1] + (3,))
-    R, t, info = jax.device_get(_solve_pnp(
-        jnp.asarray(uv_img, jnp.float32), jnp.asarray(xyz), jnp.asarray(w),
-        jnp.asarray(win.K, jnp.float32), REFINE_STEPS, "eigh"))
-    R_cv = np.full_like(win.R, np.nan)
-    t_cv = np.full_like(win.t, np.nan)
-    for i in range(len(uv)):
-        m = w[i] > 0
-        if m.sum() >= 6:
-            ok, rvec, tvec = cv2.solvePnP(np.asarray(corners, np.float64)[m],
-                                          uv_img[i][m].astype(np.float64), win.K[i], None,
-                                          flags=cv2.SOLVEPNP_ITERATIVE)
-            if ok:
-                R_cv[i], t_cv[i] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
-    return {"R": R, "t": t, "valid": info["valid"] & (w.sum(-1) >= 6), "R_cv": R_cv,
-            "t_cv": t_cv}
-
-
-def deephmap_ransac(heatmaps, win: Windows, corners, seed: int = 0):
-    """DeepHMap's baseline as the harness runs it: pipeline.backend's "deephmap" method
-    (each channel's global max, the hypothesis pool around it, baselines.ransac_pnp:
-    RANSAC_DEFINITION) on heatmaps (W,S,S,8) of win's windows, resized to BACKEND_SIZE
-    first (stage1.to_backend_size), through backend.run_chunked as the harness: the same
-    heatmaps give the harness's poses. -> {R (W,3,3), t (W,3), valid (W,)} (valid: the
-    back-end's ok)."""
-    hm, A = to_backend_size(jnp.asarray(heatmaps, jnp.float32), jnp.asarray(win.A, jnp.float32))
-    parts = backend.run_chunked(jax.random.PRNGKey(seed), hm, A, win.K, corners, "deephmap")
-    return {"R": np.concatenate([p["R"] for p in parts]),
-            "t": np.concatenate([p["t"] for p in parts]),
-            "valid": np.concatenate([p["ok"] for p in parts])}
 
 
 def pose_scores(R, t, valid, win: Windows, model) -> dict:

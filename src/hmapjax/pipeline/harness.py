@@ -4,10 +4,11 @@
 
 Per object with a stage-1 model (others are skipped with a warning): the oracle windows of
 every instance at least 10% visible (BOP19's targets; the GT bbox_obj, squared and scaled
-as in training: *oracle mode*, stated in every report), stage 1 once, then each method's
-back-end on the same heatmaps (pipeline.backend), scored with ADD(-S) at 0.1 d, the 2-D
-projection metric at 5 px (sec. 4.1) and, for YCB-V-style data, the ADD-S AUC (VOCap,
-0.1 m). pipeline/report.py writes the files.
+as in training: *oracle mode*, stated in every report), stage 1 once, then every method
+in one back-end pass on the same heatmaps (pipeline.backend.run_methods: each grouping's
+selection and hypothesis pool once, shared by its methods' scorers), scored with
+ADD(-S) at 0.1 d, the 2-D projection metric at 5 px (sec. 4.1) and, for YCB-V-style data,
+the ADD-S AUC (VOCap, 0.1 m). pipeline/report.py writes the files.
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ class ObjectResult:
     A: np.ndarray
     stage1_ms: float  # per window, batched, after compilation
     poses: dict = field(default_factory=dict)  # method -> {R, t, ok, proj2d_px, add_mm,
-    #                                               adds_mm, selection uv, probs, ms}
+    #   adds_mm, selection uv, probs, ms}; ms: per window, batched, after compilation, the
+    #   method's grouping (selection + pool) and its scorer: what it costs alone
 
 
 @dataclass
@@ -164,27 +166,24 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
         corners = info[obj_id].corners
         model = models[obj_id]
         pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
-        for m in tqdm(methods, desc=f"obj {obj_id} methods", leave=False,
-                      disable=not progress):
-            run_method(est, m, obj_id, key, hm[:be.CHUNK], A[:be.CHUNK], win.K[:be.CHUNK],
-                       corners, be.CHUNK)  # compile and warm up: the times below are steady-state
-            t1 = time.perf_counter()
-            parts = run_method(est, m, obj_id, key, hm, A, win.K, corners, be.CHUNK)
-            ms = 1e3 * (time.perf_counter() - t1) / W
-            R = np.concatenate([p["R"] for p in parts])
-            t = np.concatenate([p["t"] for p in parts])
-            ok = np.concatenate([p["ok"] for p in parts])
+        run_methods(est, methods, obj_id, key, hm[:be.CHUNK], A[:be.CHUNK],
+                    win.K[:be.CHUNK], corners, be.CHUNK)  # compile and warm up: steady state
+        ms = {}
+        out = run_methods(est, methods, obj_id, key, hm, A, win.K, corners, be.CHUNK,
+                          times=ms)
+        for m in methods:
+            p = out[m]
+            R, t, ok = p["R"], p["t"], p["ok"]
             s = pose_scores(R, t, ok, win, model)
             args = [jnp.asarray(a, jnp.float32) for a in (R, t, win.R, win.t)]
             adds = np.where(ok, np.asarray(metrics.adi(*args, pts)), np.inf)
-            sel = {k: np.concatenate([p["selection"][k] for p in parts])
-                   for k in ("uv", "valid", "score")}
+            sel = p["selection"]
             res.poses[m] = {"R": R, "t": t, "ok": ok, "proj2d_px": s["proj2d_px"],
                             "add_mm": s["add_mm"], "adds_mm": adds, "sel_uv": sel["uv"],
                             "sel_valid": sel["valid"], "score": sel["score"].mean(-1),
-                            "ms": ms,
-                            "probs": (np.asarray(parts[0]["selection"]["probs"][:keep_heatmaps])
-                                      if "probs" in parts[0]["selection"] else None)}
+                            "ms": ms[m] / W,
+                            "probs": (np.asarray(sel["probs"][:keep_heatmaps])
+                                      if "probs" in sel else None)}
         results[obj_id] = res
         scales[obj_id] = est.scales(obj_id)
         if timings and len(results) == 1:
@@ -194,11 +193,12 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                       stage_ms if timings else [], scales)
 
 
-def run_method(est: Estimator, method: str, obj_id: int, key, heatmaps, A, K, corners,
-               chunk: int):
-    """backend.run_chunked with obj_id's learned stages -> the list of per-chunk outputs."""
-    return be.run_chunked(key, heatmaps, A, K, corners, method, chunk, config=est.config,
-                          **est.nets(obj_id, method))
+def run_methods(est: Estimator, methods, obj_id: int, key, heatmaps, A, K, corners,
+                chunk: int, times: dict | None = None) -> dict:
+    """backend.run_methods_chunked with obj_id's learned stages: every method in one pass
+    -> {method: outputs over the windows}. times: backend.run_methods' (ms per method)."""
+    return be.run_methods_chunked(key, heatmaps, A, K, corners, methods, chunk,
+                                  config=est.config, times=times, **est.nets(obj_id))
 
 
 def _device() -> str:

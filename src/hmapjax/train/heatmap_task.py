@@ -37,9 +37,10 @@ from hmapjax.models.hourglass import (
     hourglass_config,
     output_uv,
 )
+from hmapjax.pipeline import backend as be
 from hmapjax.pipeline import evaluate as ev
 from hmapjax.pipeline.baselines import RANSAC_NAME
-from hmapjax.pipeline.stage1 import merged_heatmaps
+from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import SIGMA_PX, at_size
 
 
@@ -248,14 +249,22 @@ def corner_loss(pred_uv, uv, keep, inside, size):
 
 def score_windows(heatmaps, win, model, size, prefix=""):
     """The stage-1 numbers of one set of windows: median peak error (window px, corners
-    inside the window), max + PnP and RANSAC (DeepHMap's max + RANSAC on the hypothesis
-    pool, evaluate.deephmap_ransac) accuracies (5 px 2-D projection, 0.1 d ADD(-S))."""
+    inside the window), max + PnP (the back-end's "max-dlt" on the peaks alone,
+    backend.PEAKS_ONLY, on the heatmaps at their own size) and RANSAC (DeepHMap's max +
+    RANSAC on the hypothesis pool, the harness's "deephmap" on the heatmaps resized to
+    the back-end's size) accuracies (5 px 2-D projection, 0.1 d ADD(-S))."""
     p = f"{prefix}/" if prefix else ""
     err = ev.peak_errors(heatmaps, win, size)
     out = {f"{p}peak_err_px": float(np.nanmedian(err)), f"{p}windows": len(win.ids)}
-    for name, r in (("max_pnp", ev.max_pnp(heatmaps, win, model.corners)),
-                    (RANSAC_NAME, ev.deephmap_ransac(heatmaps, win, model.corners))):
-        s = ev.pose_scores(r["R"], r["t"], r["valid"], win, model)
+    key = jax.random.PRNGKey(0)
+    hm = jnp.asarray(heatmaps, jnp.float32)
+    hm_b, A_b = to_backend_size(hm, jnp.asarray(win.A, jnp.float32))
+    poses = (("max_pnp", be.run_methods_chunked(key, hm, win.A, win.K, model.corners,
+                                                ["max-dlt"], config=be.PEAKS_ONLY)["max-dlt"]),
+             (RANSAC_NAME, be.run_methods_chunked(key, hm_b, A_b, win.K, model.corners,
+                                                  ["deephmap"])["deephmap"]))
+    for name, r in poses:
+        s = ev.pose_scores(r["R"], r["t"], r["ok"], win, model)
         out[f"{p}{name}_proj2d_5px"] = s["acc_proj2d_5px"]
         out[f"{p}{name}_add_0.1d"] = s["acc_add_0.1d"]
     return out
