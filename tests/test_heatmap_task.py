@@ -32,9 +32,11 @@ def test_heatmap_task_trains_evaluates_and_checkpoints(lmo_tiny, tmp_path):
     losses = [x["loss"] for x in lines if "loss" in x]
     assert losses and all(np.isfinite(losses))
     ev = [x["eval"] for x in lines if "eval" in x][-1]
-    assert set(ev) == {"val/peak_err_px", "val/max_pnp_proj2d_5px", "val/max_pnp_add_0.1d",
-                       "val/ransac_proj2d_5px", "val/ransac_add_0.1d"}  # val, never test
-    assert all(0.0 <= ev[k] <= 1.0 for k in ev if k != "val/peak_err_px")
+    assert set(ev) == {"val/peak_err_px", "val/windows", "val/max_pnp_proj2d_5px",
+                       "val/max_pnp_add_0.1d", "val/ransac_proj2d_5px",
+                       "val/ransac_add_0.1d"}  # val, never test
+    assert ev["val/windows"] >= 1
+    assert all(0.0 <= ev[k] <= 1.0 for k in ev if k not in ("val/peak_err_px", "val/windows"))
     pools = list(wd.glob("crop_pool_obj3_64px_*.npz"))
     assert len(pools) == 1 and (wd / "checkpoints").is_dir()
 
