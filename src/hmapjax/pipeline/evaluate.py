@@ -22,7 +22,7 @@ import numpy as np
 
 from hmapjax import bop, metrics
 from hmapjax.data.heatmaps import global_max
-from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
+from hmapjax.data.windows import DEFAULT_SCALE, WINDOW_SIZE, crop_window, square_box
 from hmapjax.geometry.symmetry import canonical_pose
 
 
@@ -42,7 +42,7 @@ class Windows:
     ids: list
 
 
-def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = 128,
+def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = WINDOW_SIZE,
                    scale: float = DEFAULT_SCALE, min_visib: float = 0.1, max_windows=None):
     """Every instance of obj_id in the split at least min_visib visible (BOP19's targets),
     cut as windows; uv are the corners of the GT pose, or for a symmetric object of its

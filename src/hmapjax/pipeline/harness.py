@@ -28,6 +28,7 @@ from hmapjax.models import grouping
 from hmapjax.pipeline import backend as be
 from hmapjax.pipeline.estimator import Estimator, Stage1, check_image_camera
 from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
+from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
 AUC_MAX_M = 0.1
 """VOCap's threshold: ADD-S AUC over [0, 0.1 m] (YCB-Video, PoseCNN)."""
@@ -237,7 +238,7 @@ def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5,
     if paper_size:
         paper, names = _paper_size(est, obj_id)
         w = jax.image.resize(jnp.asarray(window), (128, 128, 3), "linear")[None]
-        f = 128 / est.stage1[obj_id].size
+        f = BACKEND_SIZE / est.stage1[obj_id].size
         A128 = np.diag([f, f, 1.0]) @ np.asarray(A, np.float64)
         A128[:2, 2] += (f - 1) / 2
         rows += _time_stages(paper, obj_id, w, jnp.asarray(A128, jnp.float32)[None],
