@@ -126,6 +126,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     existing lmo-tiny-like BOP folder (with train, val and test) to use instead of
     generating OUT/lmo-tiny. stage1_steps: stage 1's steps instead of heatmap.py:demo's
     (a new OUT then: a finished run's schedule length is part of its config)."""
+    from hmapjax import runs
     from hmapjax.data.heatmap_cache import read_manifest
     from hmapjax.pipeline import harness, report
     from hmapjax.pipeline.grouping_data import write_stage1_cache
@@ -162,7 +163,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
 
     log("[3/5] stage 2 (projection grouping) on stage 1's merged heatmaps")
     t = time.perf_counter()
-    step = max(int(p.name) for p in (s1 / "checkpoints").iterdir() if p.name.isdigit())
+    step = runs.latest_step(s1)
     caches = {"train": out / "grouping_cache", "val": out / "grouping_cache_val"}
     for split, cache in caches.items():
         try:

@@ -129,14 +129,15 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None, help="stage-1 steps (default: demo's)")
     ap.add_argument("--table-only", action="store_true", help="print the table of the runs")
     a = ap.parse_args(argv)
+    from hmapjax import runs
+
     out = Path(a.out)
     if not a.table_only:
         data = dataset(out)
         for obj in a.objects:
             for mode, canonical in MODES.items():
                 train_one(data, out / f"obj_{obj:06d}" / mode, obj, canonical, a.steps)
-    done = [o for o in OBJECTS if all((out / f"obj_{o:06d}" / m / "log.jsonl").exists()
-                                      for m in MODES)]
+    done = [o for o in OBJECTS if all(runs.read_log(out / f"obj_{o:06d}" / m) for m in MODES)]
     diffs = [paired(out, out / "lmo-sym", o) for o in done] if not a.table_only else []
     text = ("# Symmetric objects: raw vs canonical stage-1 targets (synthetic lmo, **val** "
             "split)\n\n" + table(out, OBJECTS) + "\n\n" + "\n".join(diffs) + "\n")

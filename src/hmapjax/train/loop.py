@@ -340,7 +340,7 @@ def restore_model(workdir, *, best: bool = False, config=None):
     graphdef, make_state = state_maker(task, config, tx)
     target = ckpt.abstract_like(jax.eval_shape(make_state),
                                 sharding.replicated(sharding.data_mesh()))
-    with ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
+    with ckpt.Checkpoints(workdir / runs.CHECKPOINTS, keep=config.keep,
                           best_metric=config.best_metric or None,
                           best_mode=config.best_mode) as ckpts:
         step, state = (ckpts.restore_best if best else ckpts.restore_latest)(target)
@@ -367,7 +367,7 @@ def train(config, workdir) -> TrainResult:
         if config.best_metric and evaluate is None:
             raise ConfigError(f"config.best_metric={config.best_metric!r} but task "
                               f"{config.task!r} has no evaluate()")
-        ckpts = ckpt.Checkpoints(workdir / "checkpoints", keep=config.keep,
+        ckpts = ckpt.Checkpoints(workdir / runs.CHECKPOINTS, keep=config.keep,
                                  best_metric=config.best_metric or None,
                                  best_mode=config.best_mode)
         try:

@@ -76,7 +76,7 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from hmapjax import ckpt
+from hmapjax import ckpt, runs
 from hmapjax.train.config import ConfigError, apply_overrides, to_flat_dict
 from hmapjax.train.loop import (
     Member,
@@ -309,7 +309,7 @@ def _members(stack, workdir, configs, idx) -> list[Member]:
         d = Path(workdir) / f"member_{i:02d}"
         d.mkdir(parents=True, exist_ok=True)
         stack.enter_context(lock_workdir(d))
-        c = stack.enter_context(ckpt.Checkpoints(d / "checkpoints", keep=config.keep,
+        c = stack.enter_context(ckpt.Checkpoints(d / runs.CHECKPOINTS, keep=config.keep,
                                                  best_metric=config.best_metric or None,
                                                  best_mode=config.best_mode))
         check_workdir(config, d, c)
