@@ -44,12 +44,11 @@ def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, scaled_outliers=Fal
     from hmapjax import runs
     from hmapjax.data.correspondences import TAU_PX, WRONG_PEAK_PX, corrnet_correspondences
     from hmapjax.pipeline.baselines import ransac_pnp
-    from hmapjax.train.corrnet_task import SET_KEYS, CorrNetTask, corner_scores, eval_poses
+    from hmapjax.train.corrnet_task import SET_KEYS, corner_scores, eval_poses
     from hmapjax.train.loop import resolve_config
 
     model, step, raw = runs.restore_params(corrnet_dir, task="corrnet")
     config = resolve_config(ml_collections.ConfigDict(raw))
-    task = CorrNetTask(config)
     c = config.corrnet
     fixed = tuple(c.get("wrong_peak_px", WRONG_PEAK_PX))  # the same for every R
     graphdef, state = nnx.split(model)
@@ -63,7 +62,7 @@ def run(corrnet_dir, out, pools=128, radii=RADII, n_ch=N_CH, scaled_outliers=Fal
                 peak_noise_px=c.peak_noise_px, wrong_peak_fraction=c.wrong_peak_fraction,
                 wrong_peak_px=wrong_peak_px, random_fraction=c.random_fraction)
             b = jax.device_get({k: d[k] for k in SET_KEYS})
-            _, (R, t, ok), _ = jax.device_get(eval_poses(graphdef, state, b, task.net))
+            _, (R, t, ok), _ = jax.device_get(eval_poses(graphdef, state, b, model.config))
             cn = corner_scores("corrnet", R, t, ok, b, c)["corrnet_proj2d_5px"]
             R, t, ok, _ = ransac_pnp(b["uv"], b["xyz"], b["valid"], b["K"])
             rs = corner_scores("ransac", R, t, ok, b, c)["ransac_proj2d_5px"]

@@ -392,8 +392,11 @@ def test_restore_params_equals_the_whole_train_state_restore(demo_run, tmp_path)
     assert runs.restore_params(old, task="corrnet").model.config.top_per_channel is False
     cfg["corrnet"].pop("top_per_channel")  # from before the key: the ranking it had then
     (old / "config.json").write_text(json.dumps(cfg))
+    saving = old / "checkpoints" / "99999.orbax-checkpoint-tmp-1"  # another process's save
+    saving.mkdir()
     model, _, _ = runs.restore_params(old, task="corrnet")
     assert model.config.top_per_channel is True
+    assert saving.is_dir()  # a reader leaves it alone
     assert hypotheses.PoolSpec.of_run(cfg["corrnet"]) == hypotheses.PoolSpec()
 
 

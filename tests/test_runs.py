@@ -110,3 +110,18 @@ def test_the_back_end_draws_the_pool_the_corrnets_were_trained_on():
     # runs that disagree cannot share one pool
     with pytest.raises(ValueError, match="trained on different hypothesis pools"):
         _pool_config(None, {"a": spec, "b": hypotheses.PoolSpec()})
+
+
+def test_a_corrnet_run_from_before_the_pool_key_still_resumes():
+    """train.config.config_diff (the resume check) reads a saved config without
+    corrnet.pool as the pool such runs trained on; another pool is a difference."""
+    import ml_collections
+
+    from hmapjax.train.config import config_diff
+
+    current = ml_collections.ConfigDict({"corrnet": {"model": "small",
+                                                     "pool": hypotheses.PoolSpec().as_dict()}})
+    assert config_diff({"corrnet.model": "small"}, current) == []
+    current.corrnet.pool.n_per_channel = 30
+    assert config_diff({"corrnet.model": "small"}, current) == [
+        "corrnet.pool.n_per_channel: 60 -> 30"]

@@ -140,10 +140,12 @@ class Checkpoints:
     keep: how many of the latest steps to keep (>= 1).
     best_metric / best_mode: when set, `save(..., metrics=)` ranks steps by
       `metrics[best_metric]` ('min' or 'max') and the best one is kept beside the latest.
+    read_only: for readers of a run that may still be training: nothing is created, cleaned
+      up (another process's save in progress stays), saved, deleted or moved.
     """
 
     def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str | None = None,
-                 best_mode: str = "min"):
+                 best_mode: str = "min", read_only: bool = False):
         if keep < 1:
             raise ValueError(f"keep must be >= 1, got {keep}")
         if best_mode not in ("min", "max"):
@@ -168,7 +170,9 @@ class Checkpoints:
         options = ocp.CheckpointManagerOptions(
             best_fn=best_fn, best_mode=best_mode,
             preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
-            enable_async_checkpointing=False, cleanup_tmp_directories=True, create=True)
+            enable_async_checkpointing=False, cleanup_tmp_directories=not read_only,
+            create=not read_only, read_only=read_only)
+        self.read_only = read_only
         self._rank = best_fn
         self._best_mode = best_mode
         self._mngr = _Manager(self.directory, options=options)
@@ -204,6 +208,8 @@ class Checkpoints:
              config: dict | None = None) -> None:
         """Write `state` as checkpoint `step` (synchronously). With a tracked best metric,
         `metrics` must hold it; it is stored with the step for ranking."""
+        if self.read_only:
+            raise RuntimeError(f"{self.directory} was opened read-only; cannot save step {step}")
         if self.best_metric and metrics is not None and self.best_metric not in metrics:
             raise KeyError(f"checkpoint metrics {sorted(metrics)} lack the best metric "
                            f"{self.best_metric!r}")
@@ -293,6 +299,8 @@ class Checkpoints:
         """Move the folders of `steps` (damaged ones) out of the directory, to
         `<directory>.damaged/<step>` (`<step>-1`, ... when taken), so the steps can be saved
         again; returns where they went. Only process 0 moves; every process reloads."""
+        if self.read_only:
+            raise RuntimeError(f"{self.directory} was opened read-only; cannot move steps")
         moved = []
         if jax.process_index() == 0:
             dest_root = self.directory.with_name(self.directory.name + ".damaged")

@@ -205,7 +205,7 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
         raise FileNotFoundError(f"no checkpoint in {ckdir}")
     with ckpt.Checkpoints(ckdir, keep=int(cfg.get("keep", 3)),
                           best_metric=cfg.get("best_metric") or None,
-                          best_mode=cfg.get("best_mode", "min")) as ckpts:
+                          best_mode=cfg.get("best_mode", "min"), read_only=True) as ckpts:
         step, tree = (ckpts.restore_best if best else ckpts.restore_latest)(target,
                                                                             partial=True)
     return Restored(nnx.merge(graphdef, tree["params"], tree["rest"]), int(step), cfg)

@@ -1,1 +1,3 @@
-"""Dataset readers and writers (BOP format)."""
+"""What the stages train on: object windows, patches, heatmap targets and merges, crops and
+crop pools, CorrNet correspondence sets, simulated and cached merged heatmaps. The BOP
+format is hmapjax.bop; making datasets, hmapjax.synth."""

@@ -20,7 +20,7 @@ from hmapjax.scales import POOL_PER_CHANNEL, POOL_RADIUS_PX, SIGMA_PX
 from hmapjax.synth.presets import LINEMOD_DISTANCE, LINEMOD_K
 
 
-def corner_correspondences(key, batch, mins, sizes, K=LINEMOD_K, n_per_corner=60,
+def corner_correspondences(key, batch, mins, sizes, K=LINEMOD_K, n_per_corner=POOL_PER_CHANNEL,
                            noise_px=2.0, outlier_fraction=0.0, outlier_px=80.0,
                            distance=LINEMOD_DISTANCE, dtype=jnp.float32):
     """Random views and their noisy corner correspondences.

@@ -80,8 +80,7 @@ from hmapjax.scales import REFERENCE_SIZE
 class CorrNetConfig:
     """CorrNet hyperparameters. Shapes: channels, blocks, use_confidence (separate
     compiles). alpha, beta, warmup_steps: the loss's, set here only (the CorrNet task's
-    config defaults read them; corrnet_loss takes them as arguments, traced arrays too, so
-    a sweep varies them inside one program)."""
+    config defaults read them; corrnet_loss takes them as arguments)."""
 
     channels: int = 128  # CNe
     blocks: int = 12  # CNe

@@ -237,7 +237,7 @@ def stage_timings(est: Estimator, obj_id: int, window, A, K, repeats: int = 5,
                         repeats, _net_names(est, obj_id))
     if paper_size:
         paper, names = _paper_size(est, obj_id)
-        w = jax.image.resize(jnp.asarray(window), (128, 128, 3), "linear")[None]
+        w = jax.image.resize(jnp.asarray(window), (BACKEND_SIZE, BACKEND_SIZE, 3), "linear")[None]
         f = BACKEND_SIZE / est.stage1[obj_id].size
         A128 = np.diag([f, f, 1.0]) @ np.asarray(A, np.float64)
         A128[:2, 2] += (f - 1) / 2

@@ -72,6 +72,15 @@ def default_config() -> ml_collections.ConfigDict:
 
 # keys that may change between a run and its resumption (they do not change the numbers
 # of the steps both runs make); every other key must match the saved config.json.
+def legacy_values() -> dict:
+    """Keys added after runs were saved, with the value such a run had: a saved config
+    without the key compares as that value (a CorrNet run from before corrnet.pool trained
+    on the default pool, pipeline.hypotheses.PoolSpec.of_run), so it still resumes. (A
+    function: the pool's owner imports JAX, which this module does not.)"""
+    from hmapjax.pipeline.hypotheses import PoolSpec
+
+    return {f"corrnet.pool.{k}": v for k, v in PoolSpec().as_dict().items()}
+
 RESUME_SAFE_KEYS = ("steps", "log_every", "eval_every", "ckpt_every", "keep", "max_skipped",
                     "distributed", "progress", "tensorboard")
 
@@ -210,10 +219,11 @@ def config_diff(saved: dict, current, ignore=RESUME_SAFE_KEYS) -> list[str]:
     'key: saved -> current' strings (keys under `ignore` are skipped)."""
     a = saved
     b = to_flat_dict(current)
-    out = []
+    out, legacy = [], legacy_values()
     for k in sorted(set(a) | set(b)):
         if k in ignore:
             continue
-        if a.get(k, "<absent>") != b.get(k, "<absent>"):
-            out.append(f"{k}: {a.get(k, '<absent>')!r} -> {b.get(k, '<absent>')!r}")
+        old = a.get(k, legacy.get(k, "<absent>"))
+        if old != b.get(k, "<absent>"):
+            out.append(f"{k}: {old!r} -> {b.get(k, '<absent>')!r}")
     return out

@@ -30,6 +30,7 @@ from hmapjax.data.heatmap_cache import dequantise, read_cache
 from hmapjax.data.heatmap_sim import SimConfig, random_corner_uv, simulate_heatmaps
 from hmapjax.data.heatmaps import PEAK_THRESHOLD, SIGMA, corner_heatmaps, global_max
 from hmapjax.models import grouping
+from hmapjax.pipeline.stage1 import BACKEND_SIZE
 from hmapjax.scales import FPS_RADIUS_PX
 from hmapjax.train.config import ConfigError
 
@@ -54,7 +55,7 @@ def grouping_defaults() -> ml_collections.ConfigDict:
     snaps to; fps_radius: the FPS criterion (px, sec. 4.2)."""
     sim = SimConfig()
     return ml_collections.ConfigDict(dict(
-        name="PG-2-2048+D", heatmap_size=128, grid_size=32, softmax="channel",
+        name="PG-2-2048+D", heatmap_size=BACKEND_SIZE, grid_size=32, softmax="channel",
         learn_stn=False, dropout_rate=0.5, sigma=SIGMA, source="sim",
         sim={f: getattr(sim, f) for f in sim.__dataclass_fields__},
         window_scale=WINDOW_SCALE, cache="", eval_cache="", holdout=0.1, eval_size=256,

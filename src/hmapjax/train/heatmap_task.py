@@ -8,8 +8,9 @@ device (models/augment.py) — so a resumed run sees the same data. loss(): heat
 the predictions against Gaussian corner targets (data/heatmaps.py) with background and
 occluder patches (object fraction < min_object_fraction) given zero targets. evaluate():
 merged heatmaps of the oracle windows (pipeline/stage1.py), the median peak error and the
-pose accuracies of max + PnP and of DeepHMap's max + RANSAC as the harness runs it
-(pipeline/evaluate.py; the metrics `ransac_*`: baselines.RANSAC_DEFINITION).
+pose accuracies of max + PnP and of DeepHMap's max + RANSAC as the harness runs them
+(pipeline/backend.py; scores by pipeline/evaluate.py; the metrics `ransac_*`:
+baselines.RANSAC_DEFINITION).
 """
 
 from __future__ import annotations

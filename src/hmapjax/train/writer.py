@@ -12,9 +12,10 @@ A sweep has one writer per member folder, so `tensorboard --logdir <sweep workdi
 the members side by side. tensorboardX is an optional extra (`pip install hmapjax[tb]`);
 without it the run warns once and writes log.jsonl only. No TensorFlow.
 
-A resumed run passes start_step: its event file then starts with a SessionLog.START at that
-step, which tells TensorBoard to drop what an earlier file logged after it (as log.jsonl is
-cut back to that step), so the curves read as one run.
+A run passes start_step (0 when fresh, the restored checkpoint's step when resumed): its
+event file then starts with a purge at start_step + 1, which tells TensorBoard to drop what
+an earlier file logged after start_step (as log.jsonl is cut back to that step, keeping
+that step's records), so the curves read as one run.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def _summary_writer(workdir: Path, start_step: int):
         return None
     # tensorboardX names the file by the second and opens it with 'wb': a run resumed within
     # the same second would empty its predecessor's file, so the name also gets pid and count
-    return SummaryWriter(logdir=str(workdir), purge_step=start_step or None, flush_secs=10,
+    return SummaryWriter(logdir=str(workdir), purge_step=start_step + 1, flush_secs=10,
                          filename_suffix=f".{os.getpid()}.{next(_files)}")
 
 
