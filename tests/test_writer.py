@@ -37,11 +37,13 @@ def test_event_file_holds_the_log_jsonl_scalars(tmp_path):
     assert "step" not in tb
 
     # resumed to 30 steps: a second file starting with a purge of what came after step 20
+    # (TensorBoard hides the earlier file's events at or after the purge step, 21: step 20's
+    # records, kept in log.jsonl and not logged again, stay visible)
     train(load_config(f"{TOY}:test", ["--config.steps=30", "--config.log_every=5"]), tmp_path)
     first, second = event_files(tmp_path)
     assert first.stat().st_size > 0
     starts = [ev for ev in read_events(second) if ev.HasField("session_log")]
-    assert [(ev.step, ev.session_log.status) for ev in starts] == [(20, 1)]  # START
+    assert [(ev.step, ev.session_log.status) for ev in starts] == [(21, 1)]  # START
     assert sorted(read_scalars(tmp_path)["loss"]) == [5, 10, 15, 20, 25, 30]
 
 
