@@ -5,10 +5,8 @@ it shares with train(): resume, evaluation during training, the NaN stop, event 
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -28,6 +26,7 @@ from hmapjax.train.sweep import (
     stack_states,
 )
 from hmapjax.train.tasks import ToyTask
+from kill import sigkill_when
 from tfevents import read_scalars
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -245,18 +244,14 @@ def test_a_sigkilled_sweep_resumes_and_ends_as_the_uninterrupted_one(tmp_path):
     cmd = [sys.executable, "-c", _SWEEP, f"{TOY}:test",
            json.dumps(MEMBERS), str(wd), *args]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline and proc.poll() is None:
-            log = wd / "member_02" / "log.jsonl"
-            steps = [r["step"] for r in _jsonl(log)] if log.exists() else []
-            if steps and steps[-1] >= 30 and (wd / "member_02" / "checkpoints" / "20").is_dir():
-                break
-            time.sleep(0.02)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        _, err = proc.communicate(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+
+    def ready():
+        member = wd / "member_02"
+        log = member / "log.jsonl"
+        steps = [r["step"] for r in _jsonl(log)] if log.exists() else []
+        return bool(steps) and steps[-1] >= 30 and (member / "checkpoints" / "20").is_dir()
+
+    sigkill_when(proc, ready, 90)
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "started from [20, 20, 20]" in done.stdout

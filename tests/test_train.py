@@ -4,10 +4,8 @@ each compiles the step once per test session."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import chex
@@ -23,6 +21,7 @@ from hmapjax.train import ConfigError, load_config, restore_model, train
 from hmapjax.train.config import default_config
 from hmapjax.train.steps import init_state, make_optimizer, make_train_step
 from hmapjax.train.tasks import ToyTask
+from kill import sigkill_when
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = str(ROOT / "experiments" / "toy.py")
@@ -157,17 +156,12 @@ def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path, sub_env):
     # it changes no numbers
     proc = subprocess.Popen([*cmd, "--config.toy.sleep_ms=20"], env=sub_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 60
-        while time.time() < deadline and proc.poll() is None:
-            lines = _train_lines(workdir)
-            if lines and lines[-1]["step"] >= 50 and (workdir / "checkpoints" / "40").is_dir():
-                break
-            time.sleep(0.02)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        _, err = proc.communicate(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, err.decode()[-2000:]
+
+    def ready():
+        lines = _train_lines(workdir)
+        return bool(lines) and lines[-1]["step"] >= 50 and (workdir / "checkpoints" / "40").is_dir()
+
+    sigkill_when(proc, ready, 60)
     killed_at = _train_lines(workdir)[-1]["step"]
     assert killed_at < steps
 

@@ -171,7 +171,8 @@ class Checkpoints:
             best_fn=best_fn, best_mode=best_mode,
             preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
             enable_async_checkpointing=False, cleanup_tmp_directories=not read_only,
-            create=not read_only, read_only=read_only)
+            create=not read_only)  # (orbax's own read_only logs two warnings per open; a
+        # manager that never saves deletes nothing, and save / set_aside refuse below)
         self.read_only = read_only
         self._rank = best_fn
         self._best_mode = best_mode
