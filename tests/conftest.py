@@ -5,14 +5,28 @@ leading batch shapes between arguments (one model, many poses) is part of the AP
 XLA's LLVM backend runs at -O0 here: the suite is bound by compiling hundreds of small
 programs, not by running them (-O0 cut the pipeline test's 206 s to 160 s on one core);
 results stay IEEE float either way (no fast-math at any level), so tolerances hold. Set
-XLA_FLAGS yourself to test the optimised build."""
+XLA_FLAGS yourself to test the optimised build.
+
+One persistent JAX compilation cache per test run (JAX_COMPILATION_CACHE_DIR, set by the
+first process, inherited by the xdist workers and every subprocess a test starts): the
+two workers and the CLI / SIGKILL subprocesses compile many of the same programs (the
+synthetic dataset's renderer, the toy task's step), and the second compile of each is a
+cache read. A fresh directory per run, removed at the end, so no stale entry carries over.
+Set JAX_COMPILATION_CACHE_DIR yourself to keep one between runs."""
 
 import os
+import shutil
+import tempfile
 
 _FLAGS = os.environ.get("XLA_FLAGS", "")
 if "xla_backend_optimization_level" not in _FLAGS:
     os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0 " \
                               "--xla_llvm_disable_expensive_passes=true".strip()
+
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hmapjax-test-jit-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -28,3 +42,10 @@ def lmo_tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("lmo-tiny")
     assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out), "--seed", "3"]) == 0
     return out
+
+
+def pytest_unconfigure(config):
+    """The run's own compilation cache goes with the process that made it (the controller,
+    or the only process without xdist)."""
+    if _OWN_CACHE and not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
