@@ -207,12 +207,11 @@ class Estimator:
                              n_patches or s1.n_patches, s1.net.config.patch_size, s1.mode)
         return to_backend_size(hm, A)
 
-    def search_window(self, image, K, obj_id: int, depths=SEARCH_DEPTHS_MM):
-        """The sliding-window search: (bbox xywh, score). Candidate boxes of side
-        f * diameter / z for each depth z (the object's size there), stride a third of
-        the side, over the whole frame; each merged from SEARCH_PATCHES patches; the
-        score is the sum over channels of the merged maximum (every corner found)."""
-        H, W = np.asarray(image).shape[:2]
+    def search_boxes(self, shape, K, obj_id: int, depths=SEARCH_DEPTHS_MM) -> list:
+        """The search's candidate bboxes (xywh) in a frame of `shape` (H, W): side
+        f * diameter / z for each depth z (the object's size there), stride a third of the
+        side, over the whole frame."""
+        H, W = shape
         info = self.models_info[obj_id]
         diameter = info.diameter or float(np.linalg.norm(info.sizes))
         f = float(np.sqrt(K[0][0] * K[1][1]))
@@ -223,6 +222,13 @@ class Estimator:
             for y in np.arange(0.0, max(H - side, 0.0) + 1.0, step):
                 for x in np.arange(0.0, max(W - side, 0.0) + 1.0, step):
                     boxes.append((x, y, side, side))
+        return boxes
+
+    def search_window(self, image, K, obj_id: int, depths=SEARCH_DEPTHS_MM):
+        """The sliding-window search: (bbox xywh, score). The candidates of search_boxes,
+        each merged from SEARCH_PATCHES patches; the score is the sum over channels of the
+        merged maximum (every corner found)."""
+        boxes = self.search_boxes(np.asarray(image).shape[:2], K, obj_id, depths)
         win, A = self.windows(image, K, obj_id, boxes)
         hm, _ = self.heatmaps(obj_id, win, A, n_patches=SEARCH_PATCHES)
         score = np.asarray(jnp.max(hm, axis=(1, 2)).sum(-1))
