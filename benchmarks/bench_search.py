@@ -41,17 +41,6 @@ from hmapjax.pipeline.estimator import Estimator
 METHODS = ("deephmap", "deephmappp")
 
 
-def iou(a, b) -> float:
-    """IoU of two xywh boxes."""
-    ax0, ay0, ax1, ay1 = a[0], a[1], a[0] + a[2], a[1] + a[3]
-    bx0, by0, bx1, by1 = b[0], b[1], b[0] + b[2], b[1] + b[3]
-    iw = max(0.0, min(ax1, bx1) - max(ax0, bx0))
-    ih = max(0.0, min(ay1, by1) - max(ay0, by0))
-    inter = iw * ih
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 def corners_inside(box_xywh, uv) -> bool:
     """All projected corners uv (8,2) inside the window cut around box_xywh."""
     x0, y0, side = (float(v) for v in square_box(np.asarray(box_xywh, np.float64),
@@ -104,7 +93,7 @@ def main(argv=None):
         uv = np.asarray(project(jnp.asarray(corners, jnp.float32), jnp.asarray(g.R, jnp.float32),
                                 jnp.asarray(g.t, jnp.float32), jnp.asarray(K, jnp.float32)))
         row = {"scene": sdir.name, "im": im.im_id, "visib": g.info.visib_fract,
-               "iou": iou(box, gt_box), "inside": corners_inside(box, uv),
+               "iou": float(metrics.box_iou(box, gt_box)), "inside": corners_inside(box, uv),
                "search_ms": search_ms, "full_ms": full_ms, "oracle_ms": oracle_ms}
         for m in methods:
             row[f"{m}_search_px"] = _proj_err(found[a.obj][m], g.R, g.t, pts, K)

@@ -85,18 +85,13 @@ def _train(spec, overrides, workdir: Path, log, quick=False):
     log(f"  {workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
 
 
-def _last_eval(workdir: Path) -> dict:
-    """The last evaluation a train workdir logged ({} if none)."""
-    from hmapjax import runs
-
-    return runs.last_eval(workdir)
-
-
 def stage_table(out: Path, stage1: Path) -> str:
     """Each learned stage scored on held-out data, from the runs' last evaluations: stage
     1 and the PG on the val split's oracle windows (windows like the test ones), CorrNet
     on synthetic pools."""
-    s1, pg, cc, free = (_last_eval(w) for w in (
+    from hmapjax import runs
+
+    s1, pg, cc, free = (runs.last_eval(w) for w in (
         stage1, out / "grouping", out / "corrnet" / f"obj_{OBJ_ID:06d}",
         out / "corrnet_nocc" / f"obj_{OBJ_ID:06d}"))
 

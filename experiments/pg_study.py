@@ -44,6 +44,7 @@ def _cache(stage1, out: Path, windows, pool, max_windows):
 
 def run(stage1, data, out, steps=600, names=DEFAULT_NAMES, train_cache=None, log=print):
     """Train and score every name; returns the rows [{name, fps, fps_max, channels, s}]."""
+    from hmapjax import runs
     from hmapjax.train import load_config, train
 
     out = Path(out)
@@ -63,19 +64,13 @@ def run(stage1, data, out, steps=600, names=DEFAULT_NAMES, train_cache=None, log
         config = load_config(f"{REPO / 'experiments' / 'pg.py'}:{name}", over)
         t0 = time.perf_counter()
         res = train(config, wd)
-        ev = res.evals[-1]["eval"] if res.evals else _last_eval(wd)  # a finished run: its log
+        ev = res.evals[-1]["eval"] if res.evals else runs.last_eval(wd)  # a finished run: its log
         rows.append({"name": name, "fps": ev["fps_pg"], "fps_max": ev["fps_max"],
                      "channels": int(ev["channels"]), "s": time.perf_counter() - t0})
         log(f"  {name}: {ev['fps_pg']:.1f} FPS/100 ch. (max {ev['fps_max']:.1f}) "
             f"in {rows[-1]['s']:.0f} s")
     write(rows, out, data.name)
     return rows
-
-
-def _last_eval(workdir):
-    from hmapjax import runs
-
-    return runs.last_eval(workdir)
 
 
 def write(rows, out: Path, dataset: str):

@@ -27,14 +27,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 
 SCORES = ("peaks", "plausible", "consistent")
 
@@ -67,8 +64,7 @@ def window_scores(est, image, K, obj_id) -> tuple[list, dict]:
 
 
 def main(argv=None):
-    from bench_search import iou
-    from hmapjax import bop
+    from hmapjax import bop, metrics
     from hmapjax.pipeline.estimator import Estimator
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -87,7 +83,7 @@ def main(argv=None):
         K = np.asarray(im.K, np.float64)
         gt = np.asarray(g.info.bbox_obj, np.float64)
         boxes, scores = window_scores(est, image, K, a.obj)
-        all_iou = np.asarray([iou(b, gt) for b in boxes])
+        all_iou = np.asarray(metrics.box_iou(np.asarray(boxes, np.float64), gt))
         for s in SCORES:
             ious[s].append(float(all_iou[int(np.argmax(scores[s]))]))
         ious["grid best"].append(float(all_iou.max()))

@@ -64,9 +64,9 @@ def train_one(data: Path, workdir: Path, obj_id: int, canonical: bool, steps=Non
 
 
 def last_eval(workdir: Path) -> dict:
-    from demo import _last_eval
+    from hmapjax import runs
 
-    return {k.removeprefix("val/"): v for k, v in _last_eval(workdir).items()}
+    return {k.removeprefix("val/"): v for k, v in runs.last_eval(workdir).items()}
 
 
 def table(out: Path, objects) -> str:

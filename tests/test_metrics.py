@@ -322,3 +322,14 @@ def test_verdict_names_the_winner_by_windows_with_its_interval():
     assert add_part.startswith("(-S) (0.1 d): within noise (+0 of 100 windows")
     assert "10.0% DeepHMap vs 10.0% DeepHMap++" in add_part
     assert verdict(rows).startswith("2D projection (5 px): DeepHMap wins; 60.0% DeepHMap")
+
+
+def test_box_iou_hand_checked():
+    a = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [0, 0, 10, 10], [3, 4, 0, 0]])
+    b = np.array([[5, 5, 10, 10], [0, 0, 10, 10], [20, 0, 5, 5], [3, 4, 0, 0]])
+    # 25 px overlap of two 100 px boxes: 25 / 175; the same box; disjoint; both empty
+    np.testing.assert_allclose(np.asarray(metrics.box_iou(a, b)), [1 / 7, 1.0, 0.0, 0.0],
+                               rtol=1e-6)
+    # one box against many (broadcast), and the order does not matter
+    np.testing.assert_allclose(np.asarray(metrics.box_iou(a[0], b)),
+                               np.asarray(metrics.box_iou(b, a[0])), rtol=1e-6)

@@ -92,6 +92,19 @@ def proj2d_correct(err, threshold=5.0):
     return err < threshold
 
 
+def box_iou(a, b):
+    """Intersection over union of boxes xywh (...,4) and (...,4) (broadcast) -> (...,); 0
+    where the union is empty. Detection recall counts IoU >= 0.5 with the GT bbox_obj."""
+    a, b = (jnp.asarray(x) for x in (a, b))
+    a, b = (x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
+            for x in (a, b))
+    lo = jnp.maximum(a[..., :2], b[..., :2])
+    hi = jnp.minimum(a[..., :2] + a[..., 2:], b[..., :2] + b[..., 2:])
+    inter = jnp.prod(jnp.maximum(hi - lo, 0.0), axis=-1)
+    union = jnp.prod(a[..., 2:], -1) + jnp.prod(b[..., 2:], -1) - inter
+    return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+
+
 def pose_error(R_e, t_e, R_g, t_g, pts, symmetric):
     """ADD(-S): ``adi`` where ``symmetric`` (bool, broadcastable to the batch) else ``add``.
 
