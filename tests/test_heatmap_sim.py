@@ -122,6 +122,23 @@ def test_cache_round_trip(tmp_path):
     assert not (tmp_path / "c" / "chunk_00001.npz").exists()
 
 
+def test_merge_caches_concatenates_in_order(tmp_path):
+    rng = np.random.default_rng(3)
+    a, b = [_chunk(rng, 4), _chunk(rng, 2)], [_chunk(rng, 3)]
+    hc.write_cache(tmp_path / "a", a, META)
+    hc.write_cache(tmp_path / "b", b, {**META, "obj_id": 5, "step": 7})
+    hc.merge_caches([tmp_path / "a", tmp_path / "b"], tmp_path / "ab")
+    out = hc.read_cache(tmp_path / "ab")
+    assert out["meta"]["n"] == 9
+    assert out["meta"]["source"]["obj_id"] == "2;5"
+    assert [s["obj_id"] for s in out["meta"]["source"]["sources"]] == [2, 5]
+    want = hc.quantise(np.concatenate([c["heatmaps"] for c in a + b]))
+    np.testing.assert_array_equal(out["heatmaps"], want)
+    np.testing.assert_array_equal(out["ids"], np.concatenate([c["ids"] for c in a + b]))
+    with pytest.raises(hc.HeatmapCacheError, match="no manifest"):
+        hc.merge_caches([tmp_path / "a", tmp_path / "missing"], tmp_path / "x")
+
+
 def test_cache_errors_name_the_file(tmp_path):
     rng = np.random.default_rng(1)
     d = tmp_path / "c"

@@ -8,7 +8,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src" / "hmapjax"
 
 LAYERS = [("geometry", "scales"), ("metrics",), ("bop",), ("synth",), ("data",),
-          ("models", "ckpt"), ("runs", "viz"), ("pipeline",), ("train",), ("cli",)]
+          ("models", "ckpt"), ("runs", "viz"), ("pipeline",), ("zoo",), ("train",), ("cli",)]
 RANK = {part: i for i, parts in enumerate(LAYERS) for part in parts}
 
 

@@ -109,7 +109,7 @@ def _cmd_eval(args):
     """Every method a run can do on a BOP split (pipeline/harness.py, pipeline/report.py)."""
     from hmapjax.pipeline import harness, report
     from hmapjax.pipeline.backend import methods_for
-    from hmapjax.runs import find_stages
+    from hmapjax.runs import MANIFEST, find_stages
 
     found = find_stages(args.run)
     missing = [k for k in ("grouping", "corrnet", "corrnet_nocc") if k not in found]
@@ -120,7 +120,11 @@ def _cmd_eval(args):
                           max_windows=args.max_windows, progress=not args.quiet,
                           timings=not args.no_timings)
     timings = ev.timings_ms
-    out = Path(args.out) if args.out else Path(args.run) / "eval" / report.bop_name(ev)
+    run = Path(args.run)
+    # a shipped run (zoo/, its files hashed) is not written into: runs/eval/<name>/ instead
+    shipped = (run / MANIFEST).is_file()
+    base = Path("runs") / "eval" / run.resolve().name if shipped else run / "eval"
+    out = Path(args.out) if args.out else base / report.bop_name(ev)
     summary = report.write_results(ev, out, timings)
     print(report.markdown_table(summary["rows"], ev))
     print(summary["verdict"])
@@ -129,6 +133,37 @@ def _cmd_eval(args):
     print(f"wrote {out}/ (results.md, results.csv, BOP CSVs, curves.png, overlays.png"
           f"{', grouping.png' if (out / 'grouping.png').exists() else ''}, summary.json)")
     return 0
+
+
+def _cmd_zoo(args):
+    """The shipped reference runs (hmapjax.zoo): list them, or verify their files and
+    numbers."""
+    from hmapjax import zoo
+
+    root = Path(args.root) if args.root else zoo.ROOT
+    if args.action == "list":
+        rows = zoo.list_runs(root)
+        if not rows:
+            print(f"no zoo runs under {root}")
+        for r in rows:
+            print(f"{r['path']}: objects {r['objects']}, {r['stages']} stages, "
+                  f"{r['bytes'] / 1e6:.1f} MB, commit {r['commit']}, trained "
+                  f"{r['train_s'] / 60:.0f} min on {r['hardware']}")
+        return 0
+    names = args.runs or [r["path"] for r in zoo.list_runs(root)]
+    failed = 0
+    for name in names:
+        run = Path(name) if Path(name).is_dir() else root / name
+        if not run.is_dir():
+            raise FileNotFoundError(f"no zoo run {name!r} (neither a folder nor under {root})")
+        print(f"{run}: checking {len(zoo.read_manifest(run)['files'])} files' sha256 and "
+              f"re-scoring its verify windows ...", flush=True)
+        problems = zoo.verify(run, args.data)
+        for p in problems:
+            print(f"  {p}")
+        print(f"{run}: {'FAILED' if problems else 'OK'}")
+        failed += bool(problems)
+    return 1 if failed else 0
 
 
 def build_parser():
@@ -202,11 +237,21 @@ def build_parser():
                                                 "corrnet/, corrnet_nocc/ train workdirs")
     p.add_argument("--methods", nargs="+", default=None,
                    help="methods to run (default: every one the run can do)")
-    p.add_argument("--out", default=None, help="output folder (default RUN/eval/DATASET-SPLIT)")
+    p.add_argument("--out", default=None, help="output folder (default RUN/eval/DATASET-SPLIT; "
+                   "a zoo run: runs/eval/NAME/DATASET-SPLIT)")
     p.add_argument("--max-windows", type=int, default=None, help="windows per object, at most")
     p.add_argument("--no-timings", action="store_true", help="skip the runtime table")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(fn=_cmd_eval)
+    p = sub.add_parser("zoo", help="the shipped reference runs (zoo/): list, or verify "
+                                   "their hashes and re-score a few windows of each")
+    p.add_argument("action", choices=("list", "verify"))
+    p.add_argument("runs", nargs="*", help="verify: zoo run names or folders (default all)")
+    p.add_argument("--root", default=None,
+                   help="the zoo folder (default: the repository's zoo/, hmapjax.zoo.ROOT)")
+    p.add_argument("--data", default=None, help="verify: where to make (or find) the "
+                   "verify windows' synthetic dataset (default: a temporary folder)")
+    p.set_defaults(fn=_cmd_zoo)
     return ap
 
 
@@ -233,8 +278,8 @@ def main(argv=None):
             )
 
             errors += (NonFiniteLossError, WorkdirLockedError, CheckpointError)
-        if args.command == "eval":  # unknown methods, missing stages or run folders
-            errors += (ValueError, FileNotFoundError, KeyError)
+        if args.command in ("eval", "zoo"):  # unknown methods, missing stages or runs,
+            errors += (ValueError, FileNotFoundError, KeyError)  # damaged files (RunError)
         if isinstance(e, errors):
             print(f"hmapjax: error: {e}", file=sys.stderr)
             return 2

@@ -7,6 +7,12 @@ both read runs through it).
                            EvalRecord after each evaluation (train.writer writes them)
       checkpoints/<step>/  the train state of each kept step (ckpt.py, orbax)
       events.out.tfevents.*  the same scalars for TensorBoard, when tensorboardX is there
+      params.npz           instead of log and checkpoints/, in an exported run (the zoo's):
+                           the parameters and model variables of one step, no optimiser
+
+An exported stage is read like a trained one. When a `manifest.json` one or two folders up
+(the zoo's run folder) lists its files with their sha256, every file read is checked
+against it first, and a mismatch is a RunError naming the damaged file.
 
 A run folder (`RUN_DIR`, the demo's for instance) holds stage runs one or two levels down;
 `find_stages` classifies them by their config's task. `restore_params` rebuilds a stage's
@@ -30,9 +36,14 @@ from hmapjax.bop.write import atomic_write
 
 __all__ = ["CONFIG", "LOG", "CHECKPOINTS", "RunError", "TrainRecord", "EvalRecord",
            "read_config", "write_config", "read_log", "last_eval", "cut_log", "write_text",
-           "latest_step", "find_stages", "Restored", "restore_params", "STAGE_TASKS"]
+           "latest_step", "find_stages", "Restored", "restore_params", "STAGE_TASKS",
+           "PARAMS", "MANIFEST", "export_params", "sha256", "check_files", "is_stage"]
 
 CONFIG, LOG, CHECKPOINTS = "config.json", "log.jsonl", "checkpoints"
+PARAMS, MANIFEST = "params.npz", "manifest.json"
+STEP_KEY = "__step__"
+"""params.npz's key holding the exported checkpoint step (the others: 'params' / 'rest' +
+the leaf's jax keystr path)."""
 
 
 class RunError(ValueError):
@@ -141,9 +152,140 @@ def cut_log(workdir, step: int) -> None:
 # -- checkpoints -------------------------------------------------------------------------------
 
 def latest_step(workdir) -> int | None:
-    """The newest saved step of the run (None when it has saved none)."""
-    steps = ckpt.saved_steps(Path(workdir) / CHECKPOINTS)
+    """The newest saved step of the run (None when it has saved none; an exported run's
+    step)."""
+    workdir = Path(workdir)
+    steps = ckpt.saved_steps(workdir / CHECKPOINTS)
+    if not steps and (workdir / PARAMS).is_file():
+        return _exported_step(workdir)
     return steps[-1] if steps else None
+
+
+def is_stage(workdir) -> bool:
+    """A stage run: config.json with checkpoints/ (trained here) or params.npz (exported)."""
+    wd = Path(workdir)
+    return (wd / CONFIG).is_file() and ((wd / CHECKPOINTS).is_dir() or (wd / PARAMS).is_file())
+
+
+# -- exported runs (params.npz) and their manifest's hashes ------------------------------------
+
+def sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest_of(workdir: Path) -> tuple[Path, dict] | None:
+    """The manifest.json one or two folders above workdir (or in it), with its folder."""
+    for root in (workdir, workdir.parent, workdir.parent.parent):
+        path = root / MANIFEST
+        if path.is_file():
+            try:
+                m = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise RunError(f"{path} is not valid JSON ({e})") from None
+            if not isinstance(m, dict) or not isinstance(m.get("files"), dict):
+                raise RunError(f"{path}: a manifest needs a 'files' object "
+                               f"{{relative path: sha256}}")
+            return root, m
+    return None
+
+
+def check_files(workdir, names=(CONFIG, PARAMS)) -> None:
+    """Check workdir's files against the sha256 of the manifest above it (nothing to check
+    without one). RunError naming the file when it is damaged, missing or unlisted."""
+    workdir = Path(workdir)
+    found = _manifest_of(workdir)
+    if found is None:
+        return
+    root, m = found
+    for name in names:
+        path = workdir / name
+        rel = path.relative_to(root).as_posix()
+        want = m["files"].get(rel)
+        if want is None:
+            raise RunError(f"{path}: not listed in {root / MANIFEST} (no hash to check it by)")
+        if not path.is_file():
+            raise RunError(f"{path}: missing (listed in {root / MANIFEST})")
+        got = sha256(path)
+        if got != want:
+            raise RunError(f"{path} is damaged: its sha256 {got[:16]}... differs from "
+                           f"{want[:16]}... in {root / MANIFEST}; restore the file (git "
+                           f"checkout) or export the run again")
+
+
+def _exported_step(workdir: Path) -> int:
+    import numpy as np
+
+    path = workdir / PARAMS
+    try:
+        with np.load(path) as z:
+            return int(z[STEP_KEY])
+    except (OSError, ValueError, KeyError) as e:
+        raise RunError(f"{path}: unreadable exported parameters ({e})") from None
+
+
+def export_params(workdir, dest, *, dtype="float16", best: bool = False) -> dict:
+    """Write the stage run's latest (best=True: best) parameters to dest/params.npz with
+    its config.json: floating-point parameters cast to `dtype` (the model's other
+    variables, batch-norm statistics, keep theirs), compressed. -> {'step', 'n_params',
+    'bytes'}."""
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    model, step, cfg = restore_params(workdir, best=best)
+    _, params, rest = nnx.split(model, nnx.Param, ...)
+    arrays = {STEP_KEY: np.asarray(step, np.int64)}
+    n = 0
+    for prefix, tree, cast in (("params", params, True), ("rest", rest, False)):
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            a = np.asarray(leaf)
+            if cast and np.issubdtype(a.dtype, np.floating):
+                a = a.astype(dtype)
+                n += a.size
+            arrays[prefix + jax.tree_util.keystr(path)] = a
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    write_text(dest / CONFIG, json.dumps(cfg, indent=1, sort_keys=True))
+    atomic_write(dest / PARAMS, lambda f: np.savez_compressed(f, **arrays))
+    return {"step": step, "n_params": n, "bytes": (dest / PARAMS).stat().st_size}
+
+
+def _restore_exported(workdir: Path, graphdef, params, rest) -> tuple:
+    """(model, step) from workdir/params.npz into the abstract state, each leaf cast to the
+    model's dtype; RunError naming the file and key when one is missing or misshapen."""
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    check_files(workdir)
+    path = workdir / PARAMS
+    try:
+        z = dict(np.load(path))
+    except (OSError, ValueError) as e:
+        raise RunError(f"{path}: unreadable exported parameters ({e})") from None
+    trees = []
+    for prefix, tree in (("params", params), ("rest", rest)):
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        out = []
+        for kp, leaf in leaves:
+            key = prefix + jax.tree_util.keystr(kp)
+            if key not in z:
+                raise RunError(f"{path}: no {key!r} (exported from another net than "
+                               f"{workdir / CONFIG} builds)")
+            if tuple(z[key].shape) != tuple(leaf.shape):
+                raise RunError(f"{path}: {key!r} has shape {z[key].shape}, the net of "
+                               f"{workdir / CONFIG} needs {tuple(leaf.shape)}")
+            out.append(jax.numpy.asarray(z[key].astype(leaf.dtype)))
+        trees.append(jax.tree_util.tree_unflatten(treedef, out))
+    if STEP_KEY not in z:
+        raise RunError(f"{path}: no {STEP_KEY!r} (not an hmapjax export)")
+    return nnx.merge(graphdef, *trees), int(z[STEP_KEY])
 
 
 class Restored(NamedTuple):
@@ -185,7 +327,9 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
     latest checkpoint that restores (the best by the run's best_metric with best=True);
     damaged steps are skipped with ckpt's DamagedCheckpointWarning. Only the parameters
     and the model's other variables are read, not the optimiser state. `task`: the task
-    the caller expects (a RunError names both when the run is another's)."""
+    the caller expects (a RunError names both when the run is another's). An exported run
+    (params.npz, no checkpoints) gives its one step, its files checked against the
+    manifest above it (check_files)."""
     import jax
     import numpy as np
     from flax import nnx
@@ -197,6 +341,9 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
     cls, net = _net(cfg.get("task"), cfg, workdir)
     abstract = nnx.eval_shape(lambda: cls(net, rngs=nnx.Rngs(0)))
     graphdef, params, rest = nnx.split(abstract, nnx.Param, ...)
+    if not ckpt.saved_steps(workdir / CHECKPOINTS) and (workdir / PARAMS).is_file():
+        model, step = _restore_exported(workdir, graphdef, params, rest)
+        return Restored(model, step, cfg)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = ckpt.abstract_like({"step": jax.ShapeDtypeStruct((), np.int32), "params": params,
                                  "rest": rest}, device)
@@ -216,7 +363,7 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
 def find_stages(run_dir) -> dict:
     """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': [workdir, ...],
     'corrnet_nocc': [...]} (one CorrNet per object box) of the train workdirs (holding
-    config.json and checkpoints/) one or two levels under run_dir, classified by task
+    config.json and checkpoints/ or params.npz) one or two levels under run_dir, classified by task
     (corrnet by corrnet.correlation). A folder named obj_XXXXXX whose config is another
     object's is a ValueError; later duplicate stage-1 / grouping runs warn and are
     ignored (Estimator keeps the first CorrNet of each box)."""
@@ -226,8 +373,10 @@ def find_stages(run_dir) -> dict:
     found: dict = {"stage1": {}}
     for cfg_path in sorted(list(root.glob(f"*/{CONFIG}")) + list(root.glob(f"*/*/{CONFIG}"))):
         wd = cfg_path.parent
-        if not (wd / CHECKPOINTS).is_dir():
+        if not is_stage(wd):
             continue
+        if (wd / PARAMS).is_file():
+            check_files(wd, (CONFIG,))  # an exported run's damaged config is refused
         try:
             cfg = read_config(wd)
         except RunError as e:

@@ -173,3 +173,29 @@ def read_cache(directory) -> dict:
     out = {k: np.concatenate([p[k] for p in parts]) for k in KEYS}
     out["meta"] = m
     return out
+
+
+def merge_caches(sources: Iterable, directory) -> Path:
+    """One cache holding every window of the caches in `sources` (the same shape), in that
+    order: e.g. the stage-1 heatmaps of several objects, for one grouping net trained on
+    all of them. Its source lists the sources' (workdir, step, dataset, split and obj_id
+    joined by ';'; `sources` their manifests' sources). -> the manifest's path."""
+    sources = [Path(s) for s in sources]
+    if not sources:
+        raise HeatmapCacheError(f"{directory}: no caches to merge")
+    metas = [read_manifest(s)["source"] for s in sources]
+
+    def chunks():
+        for s in sources:
+            m = read_manifest(s)
+            for entry in m["chunks"]:
+                path = s / entry["file"]
+                try:
+                    with np.load(path) as z:
+                        yield {k: z[k] for k in KEYS}
+                except (OSError, ValueError, KeyError) as e:
+                    raise HeatmapCacheError(f"{path}: unreadable chunk ({e})") from e
+
+    meta = {k: ";".join(str(m[k]) for m in metas) for k in SOURCE_KEYS}
+    meta["sources"] = metas
+    return write_cache(directory, chunks(), meta)
