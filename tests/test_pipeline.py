@@ -54,8 +54,9 @@ def test_demo_chain_writes_every_artefact(demo_run, lmo_tiny):
         assert all(np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-4) for r in res)
         n = int(next(r["windows"] for r in rows if r["method"] == m and r["obj_id"] == "2"))
         assert n == len(gt) and len(res) <= n
-    for png in ("curves.png", "overlays.png", "grouping.png"):
-        assert cv2.imread(str(ev / png)) is not None, png
+    for png, width in (("curves.png", 400), ("overlays.png", 900), ("grouping.png", 900)):
+        img = cv2.imread(str(ev / png))  # decodes, at a size where peaks can be seen
+        assert img is not None and img.shape[1] >= width and img.shape[0] >= 380, png
     s = json.loads((ev / "summary.json").read_text())
     assert s["oracle_windows"] and s["verdict"] == summary["verdict"]
     assert "DeepHMap" in s["verdict"]
@@ -410,3 +411,70 @@ def test_the_estimator_refuses_a_pool_its_corrnets_were_not_trained_on(demo_run)
     with pytest.raises(ValueError, match=r"corrnet(_nocc)?/obj_000002: a CorrNet trained on "
                                          r"pools of R = 10 px, N_ch = 60"):
         Estimator.from_run(out, config=BackendConfig(n_per_channel=30))
+
+
+def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_run, lmo_tiny,
+                                                                         tmp_path, capsys,
+                                                                         monkeypatch):
+    """zoo.export_stages + zoo.finish on the quick demo run: float16 parameters equal to the
+    run's float32 ones rounded (nothing else changed), the same stages found, the verify
+    windows reproduced by zoo.verify, `hmapjax eval` on it writing beside, not into, it; a
+    byte flipped in params.npz or config.json, a file
+    missing or one added is refused with the file's name (runs.restore_params,
+    find_stages, zoo.check_hashes, `hmapjax zoo verify`)."""
+    import jax
+    from flax import nnx
+
+    from hmapjax import runs, zoo
+
+    out, _ = demo_run
+    dest = tmp_path / "zoo" / "quick"
+    stages = zoo.export_stages(out, dest, log=lambda *a: None)
+    assert sorted(stages) == ["corrnet/obj_000002", "corrnet_nocc/obj_000002", "grouping",
+                              "stage1/obj_000002"]
+    spec = {"dataset": {"preset": "lmo-tiny", "seed": 3}, "split": "val",
+            "methods": ["deephmap", "deephmappp"], "max_windows": 2}
+    zoo.finish(dest, {"stages": stages}, spec, lmo_tiny)
+    for rel, entry in stages.items():
+        a, step, cfg = runs.restore_params(out / rel)
+        b, step_b, cfg_b = runs.restore_params(dest / rel)
+        assert step == step_b == entry["step"] == runs.latest_step(dest / rel) and cfg == cfg_b
+        _, pa, ra = nnx.split(a, nnx.Param, ...)
+        _, pb, rb = nnx.split(b, nnx.Param, ...)
+        for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
+            x = np.asarray(x)
+            want = x.astype(np.float16).astype(x.dtype) if x.dtype.kind == "f" else x
+            np.testing.assert_array_equal(np.asarray(y), want)
+        for x, y in zip(jax.tree.leaves(ra), jax.tree.leaves(rb), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x))  # kept as they are
+    assert runs.find_stages(dest)["stage1"] == {2: dest / "stage1" / "obj_000002"}
+    assert zoo.check_hashes(dest) == [] and zoo.verify(dest, lmo_tiny) == []
+    want = zoo.read_manifest(dest)["verify"]["numbers"]
+    assert set(want) == {"2"} and len(want["2"]["proj2d_px"]["deephmappp"]) == 2
+    monkeypatch.chdir(tmp_path)  # `hmapjax eval` on it writes runs/eval/NAME/, not into it
+    with pytest.warns(UserWarning, match=r"objects \[1, 3, 4, 5\] have no stage-1 model"):
+        assert cli.main(["eval", "--run", str(dest), "--dataset", str(lmo_tiny), "--split",
+                         "val", "--methods", "deephmappp", "--max-windows", "1",
+                         "--no-timings", "--quiet"]) == 0
+    assert len(list((tmp_path / "runs" / "eval" / "quick").glob("*-val/results.csv"))) == 1
+    assert zoo.check_hashes(dest) == []
+
+    params = dest / "stage1" / "obj_000002" / runs.PARAMS
+    good = params.read_bytes()
+    params.write_bytes(good[:100] + bytes([good[100] ^ 1]) + good[101:])
+    with pytest.raises(runs.RunError, match=r"stage1/obj_000002/params\.npz is damaged"):
+        runs.restore_params(dest / "stage1" / "obj_000002")
+    assert zoo.check_hashes(dest) == [f"{params}: damaged (its sha256 differs from the "
+                                      "manifest's)"]
+    assert cli.main(["zoo", "verify", str(dest)]) == 1
+    assert f"{params}: damaged" in capsys.readouterr().out
+    params.write_bytes(good)
+    config = dest / "grouping" / runs.CONFIG
+    config.write_text(config.read_text().replace('"steps"', '"steps" ', 1))
+    with pytest.raises(runs.RunError, match=r"grouping/config\.json is damaged"):
+        runs.find_stages(dest)
+    config.unlink()
+    (dest / "extra.txt").write_text("x")
+    assert sorted(zoo.check_hashes(dest)) == sorted([
+        f"{config}: missing (listed in the manifest)",
+        f"{dest / 'extra.txt'}: not listed in the manifest"])

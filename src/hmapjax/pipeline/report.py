@@ -29,6 +29,7 @@ import numpy as np
 from hmapjax import bop, viz
 from hmapjax.bop.write import atomic_write, write_results_csv
 from hmapjax.data.heatmaps import corner_inside
+from hmapjax.geometry.box import BOX_EDGES
 from hmapjax.metrics import false_projection_selections, paired_bootstrap
 from hmapjax.pipeline.backend import METHODS
 from hmapjax.pipeline.baselines import RANSAC_DEFINITION, RANSAC_NAME
@@ -144,7 +145,7 @@ def verdict(rows, ev=None) -> str:
     for k, name in (("proj2d_5px", "2D projection (5 px)"), ("add_0.1d", "ADD(-S) (0.1 d)")):
         text = f"{100 * a[k]:.1f}% DeepHMap vs {100 * b[k]:.1f}% DeepHMap++"
         if ev is not None:
-            ok = {m: np.concatenate([_correct(ev, o, m, k) for o in ev.objects])
+            ok = {m: np.concatenate([correct(ev, o, m, k) for o in ev.objects])
                   for m in ("deephmap", "deephmappp")}
             bs = paired_bootstrap(ok["deephmap"], ok["deephmappp"])
             n, dw = bs["n"], bs["diff_windows"]
@@ -162,7 +163,7 @@ def verdict(rows, ev=None) -> str:
     return ". ".join(out) + "."
 
 
-def _correct(ev, obj_id, method, key) -> np.ndarray:
+def correct(ev, obj_id, method, key) -> np.ndarray:
     """(W,) bool: the method's poses of an object's windows that pass `key`'s metric."""
     p = ev.objects[obj_id].poses[method]
     if key == "proj2d_5px":
@@ -243,52 +244,99 @@ def _curves(ev, path):
     write_figure(path, fig)
 
 
-def _grouping_figure(ev, path, n=4):
-    """Per window (most occluded first): the merged heatmap with the max selection, the
-    PG output with its selection, GT corners as white rings (fig. 6)."""
-    tiles = []
-    for r in ev.objects.values():
+GT_RGB, ESTIMATE_RGB = "red", "blue"
+"""The paper's overlay colours (fig. 7): the GT box red, the estimate blue; DeepHMap's
+estimate dashed orange beside DeepHMap++'s."""
+OVERLAY_STYLE = {"deephmappp": (ESTIMATE_RGB, "-"), "deephmap": ("orange", "--")}
+
+
+def _grouping_figure(ev, path, n=2, max_rows=8):
+    """Per object its `n` most occluded windows (at most max_rows in all), one row each:
+    the merged heatmap (max over the 8 channels) with the max selection (DeepHMap, eq. 1)
+    and the PG's output (each channel over its own max) with the PG's selection (DeepHMap++),
+    GT corners as white rings (fig. 6), colour bars, titles and a legend."""
+    rows = []
+    for obj_id, r in ev.objects.items():
         p = r.poses.get("deephmappp")
         if p is None or p.get("probs") is None or r.heatmaps is None:
             continue
-        order = np.argsort(r.visib[:len(r.heatmaps)])[:n]
         sel_max = r.poses.get("deephmap", r.poses.get("max-dlt", p))["sel_uv"]
-        for i in order:
-            hm = r.heatmaps[i]
-            blank = np.zeros(hm.shape[:2] + (3,), np.float32)
-            probs = cv2.resize(np.asarray(p["probs"][i], np.float32), hm.shape[:2],
+        for i in np.argsort(r.visib[:len(r.heatmaps)])[:n]:
+            probs = cv2.resize(np.asarray(p["probs"][i], np.float32), r.heatmaps.shape[1:3],
                                interpolation=cv2.INTER_NEAREST)
             probs = probs / np.maximum(probs.max(axis=(0, 1), keepdims=True), 1e-12)
-            for maps, uv in ((hm, sel_max[i]), (probs, p["sel_uv"][i])):
-                t = viz.heatmap_overlay(blank, maps, uv)
-                for u, v in r.uv_gt[i]:
-                    cv2.circle(t, (int(round(u)), int(round(v))), 4, (255, 255, 255), 1)
-                tiles.append(t)
-    if tiles:
-        _png(path, viz.grid(np.stack(tiles), cols=2))
+            rows.append((obj_id, r, i, (np.asarray(r.heatmaps[i], np.float32), sel_max[i]),
+                         (probs, p["sel_uv"][i])))
+    rows = rows[:max_rows]
+    if not rows:
+        return
+    fig, axes = plt.subplots(len(rows), 2, figsize=(10.5, 4.4 * len(rows)), squeeze=False,
+                             layout="constrained")
+    for ax_row, (obj_id, r, i, (hm, s_max), (pg, s_pg)) in zip(axes, rows, strict=True):
+        sid, im_id, _ = r.ids[i]
+        for ax, maps, sel, what in ((ax_row[0], hm, s_max, "merged heatmaps, max selection"),
+                                    (ax_row[1], pg, s_pg, "PG output, PG selection")):
+            im = ax.imshow(np.clip(maps.max(-1), 0, 1), cmap="jet", vmin=0, vmax=1)
+            ax.scatter(*r.uv_gt[i].T, s=60, facecolors="none", edgecolors="white",
+                       linewidths=1.5, label="GT corner")
+            ax.scatter(*np.asarray(sel).T, s=40, marker="x", c="magenta", linewidths=1.5,
+                       label="selected peak")
+            ax.set(title=f"obj {obj_id}, scene {sid} im {im_id} ({r.visib[i]:.0%} visible)\n"
+                         f"{what}", xlabel="window x (px)", ylabel="window y (px)")
+            ax.title.set_fontsize(9)
+            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02,
+                         label="max over channels" if ax is ax_row[0] else "max over channels, "
+                         "each / its max")
+    axes[0][0].legend(loc="lower left", fontsize=7, framealpha=0.8)
+    fig.suptitle(f"Projection grouping on {ev.dataset}/{ev.split} (oracle windows): max "
+                 f"(DeepHMap) vs PG (DeepHMap++), the most occluded windows", fontsize=10)
+    write_figure(path, fig)
 
 
 def _overlays(ev, path, frames):
-    """Up to `frames` frames: GT boxes in the object's colour, DeepHMap's estimate in
-    yellow and DeepHMap++'s in white (whichever of them ran)."""
+    """Up to `frames` frames, zoomed on one window each: the GT box (red) and the estimates of
+    DeepHMap++ (blue) and DeepHMap (dashed orange), whichever ran and found a pose, with
+    their 2-D errors in the title and a legend."""
+    from matplotlib.lines import Line2D
+
     tiles = []
-    colours = {"deephmap": (255, 225, 25), "deephmappp": (255, 255, 255)}
     for obj_id, r in ev.objects.items():
-        corners = ev.models[obj_id].corners
-        for i in range(min(frames, len(r.ids))):
-            sid, im_id, _ = r.ids[i]
-            sdir = bop.scene_path(ev.dataset_dir, ev.split, sid)
-            img = bop.load_image(sdir, im_id).copy()
-            viz.draw_box(img, viz.project_np(corners, r.R_gt[i], r.t_gt[i], r.K[i]),
-                         viz.colour(obj_id), 2, f"obj {obj_id}")
-            for m, c in colours.items():
-                if m in r.poses and r.poses[m]["ok"][i]:
-                    viz.draw_box(img, viz.project_np(corners, r.poses[m]["R"][i],
-                                                     r.poses[m]["t"][i], r.K[i]), c, 1)
-            tiles.append(img)
+        for i in range(min(frames - len(tiles), len(r.ids))):
+            tiles.append((obj_id, r, i))
         if len(tiles) >= frames:
             break
-    if tiles:
-        h = min(t.shape[0] for t in tiles)
-        w = min(t.shape[1] for t in tiles)
-        _png(path, viz.grid(np.stack([t[:h, :w] for t in tiles]), cols=2))
+    if not tiles:
+        return
+    cols = min(2, len(tiles))
+    nrows = -(-len(tiles) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(5.5 * cols, 5.4 * nrows), squeeze=False)
+    for ax in axes.flat[len(tiles):]:
+        ax.axis("off")
+    for ax, (obj_id, r, i) in zip(axes.flat, tiles, strict=False):
+        corners = ev.models[obj_id].corners
+        sid, im_id, _ = r.ids[i]
+        ax.imshow(bop.load_image(bop.scene_path(ev.dataset_dir, ev.split, sid), im_id))
+        boxes = [(viz.project_np(corners, r.R_gt[i], r.t_gt[i], r.K[i]), GT_RGB, "-", 2.0)]
+        errs = []
+        for m, (c, ls) in OVERLAY_STYLE.items():
+            if m in r.poses and r.poses[m]["ok"][i]:
+                boxes.append((viz.project_np(corners, r.poses[m]["R"][i], r.poses[m]["t"][i],
+                                             r.K[i]), c, ls, 1.2))
+                errs.append(f"{METHODS[m].label.split(' (')[0]} "
+                            f"{float(r.poses[m]['proj2d_px'][i]):.1f} px")
+        for uv, c, ls, lw in boxes:
+            for a, b in np.asarray(BOX_EDGES):
+                ax.plot(*uv[[a, b]].T, color=c, ls=ls, lw=lw)
+        lo, hi = boxes[0][0].min(0), boxes[0][0].max(0)  # zoomed on the GT box
+        centre, half = (lo + hi) / 2, max(60.0, 0.9 * float((hi - lo).max()))
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] + half, centre[1] - half)
+        ax.set(title=f"obj {obj_id}, scene {sid} im {im_id} ({r.visib[i]:.0%} visible)\n"
+                     f"2D error: {', '.join(errs) or 'no pose'}", xticks=[], yticks=[])
+        ax.title.set_fontsize(9)
+    handles = [Line2D([], [], color=GT_RGB, lw=2, label="GT")] + [
+        Line2D([], [], color=c, ls=ls, label=METHODS[m].label)
+        for m, (c, ls) in OVERLAY_STYLE.items() if m in ev.methods]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=9)
+    fig.suptitle(f"Poses on {ev.dataset}/{ev.split} (oracle windows)", fontsize=11)
+    write_figure(path, fig)
