@@ -36,11 +36,25 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 @pytest.fixture(scope="session")
 def lmo_tiny(tmp_path_factory):
-    """`hmapjax synth --preset lmo-tiny --seed 3`, written once per test session (~25 s)."""
+    """`hmapjax synth --preset lmo-tiny --seed 3`, written once per test run (~25 s): under
+    xdist in the run's shared temporary folder, by the first worker that asks while the
+    others wait on a lock (the second finds it made: synth keeps finished scenes). Tests
+    read it and never change it."""
+    import fcntl
+
     from hmapjax import cli
 
-    out = tmp_path_factory.mktemp("lmo-tiny")
-    assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out), "--seed", "3"]) == 0
+    shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if shared else base  # pytest-N/, common to this run's workers
+    out = root / "lmo-tiny-seed3"
+    with open(root / "lmo-tiny-seed3.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out), "--seed",
+                             "3"]) == 0
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return out
 
 

@@ -163,13 +163,25 @@ def verify_numbers(ev) -> dict:
 
 def verify_dataset(spec: dict, where=None) -> Path:
     """The verify windows' dataset: spec's synthetic preset and seed, made in `where` (a
-    temporary folder when None; reused when it holds the same dataset)."""
+    temporary folder when None). A folder that already holds that dataset (its synth
+    manifest says the same preset and seed, every split written) is used as it is, not
+    written to."""
+    from dataclasses import asdict
+
+    from hmapjax.synth import scenes
     from hmapjax.synth.presets import with_frames
-    from hmapjax.synth.scenes import synthesize
 
     out = Path(where) if where is not None else Path(tempfile.mkdtemp(prefix="zoo-verify-"))
     preset = with_frames(spec["preset"], **spec.get("frames", {}))
-    return synthesize(out, preset, seed=int(spec["seed"]), progress=False)
+    want = json.loads(json.dumps({"preset": asdict(preset), "seed": int(spec["seed"]),
+                                  "models": None}))
+    try:
+        made = json.loads((out / scenes.MANIFEST).read_text())
+    except (OSError, ValueError):
+        made = None
+    if made == want and (out / "test_targets_bop19.json").is_file():
+        return out
+    return scenes.synthesize(out, preset, seed=int(spec["seed"]), progress=False)
 
 
 def _close(got: float, want: float) -> bool:

@@ -119,10 +119,11 @@ def _check_image_sizes(root: Path, split: str) -> None:
 
 def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_windows=None,
              seed: int = 0, progress: bool = True, keep_heatmaps: int = 8,
-             timings: bool = True) -> Evaluation:
+             timings: bool = True, paper_size: bool = True) -> Evaluation:
     """Every method of `methods` (default: all the run can do) on every instance of the
     split; see the module docstring. Methods the run cannot do raise ValueError naming the
-    missing stage. timings: also measure stage_timings on the first window."""
+    missing stage. timings: also measure stage_timings on the first window (paper_size: with
+    the paper-size nets' rows, ~30 s more on 2 CPU cores)."""
     root = Path(dataset_dir)
     if max_windows is not None and max_windows < 1:
         raise ValueError(f"max_windows (--max-windows) must be at least 1, got {max_windows}")
@@ -188,7 +189,8 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
         results[obj_id] = res
         scales[obj_id] = est.scales(obj_id)
         if timings and len(results) == 1:
-            stage_ms = stage_timings(est, obj_id, win.images[0], win.A[0], win.K[0])
+            stage_ms = stage_timings(est, obj_id, win.images[0], win.A[0], win.K[0],
+                                     paper_size=paper_size)
     return Evaluation(root.name, str(root), split, str(run_dir), methods, results, models,
                       skipped, est.sources, "ycbv" in root.name.lower(), _device(),
                       stage_ms if timings else [], scales)
