@@ -418,7 +418,7 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
                                                                          monkeypatch):
     """zoo.export_stages + zoo.finish on the quick demo run: float16 parameters equal to the
     run's float32 ones rounded (nothing else changed), the same stages found, the verify
-    windows reproduced by zoo.verify, `hmapjax eval` on it writing beside, not into, it; a
+    windows' numbers recorded, `hmapjax eval` on it writing beside, not into, it; a
     byte flipped in params.npz or config.json, a file
     missing or one added is refused with the file's name (runs.restore_params,
     find_stages, zoo.check_hashes, `hmapjax zoo verify`)."""
@@ -448,7 +448,7 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
         for x, y in zip(jax.tree.leaves(ra), jax.tree.leaves(rb), strict=True):
             np.testing.assert_array_equal(np.asarray(y), np.asarray(x))  # kept as they are
     assert runs.find_stages(dest)["stage1"] == {2: dest / "stage1" / "obj_000002"}
-    assert zoo.check_hashes(dest) == [] and zoo.verify(dest, lmo_tiny) == []
+    assert zoo.check_hashes(dest) == []  # (zoo.verify's re-scoring: tests/test_zoo.py)
     want = zoo.read_manifest(dest)["verify"]["numbers"]
     assert set(want) == {"2"} and len(want["2"]["proj2d_px"]["deephmappp"]) == 2
     monkeypatch.chdir(tmp_path)  # `hmapjax eval` on it writes runs/eval/NAME/, not into it
@@ -478,3 +478,64 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     assert sorted(zoo.check_hashes(dest)) == sorted([
         f"{config}: missing (listed in the manifest)",
         f"{dest / 'extra.txt'}: not listed in the manifest"])
+
+
+def test_predict_writes_poses_csv_and_overlays_and_names_bad_input(demo_run, lmo_tiny, tmp_path,
+                                                                   capsys):
+    """`hmapjax predict` on a folder of the fixture's test frames with their GT boxes: per
+    frame the pose Estimator.predict gives for the same box (batch 1: the same draws), a
+    BOP CSV row per valid pose, an overlay per frame; and each bad input refused with rc 2
+    and the file or value named."""
+    from hmapjax.pipeline.estimator import Estimator
+
+    run, _ = demo_run
+    sdir = bop.scene_path(lmo_tiny, "test", 2)
+    scene = bop.load_scene(sdir)
+    ids = sorted(scene.images)[:2]
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    boxes = {}
+    for i in ids:
+        shutil.copy(bop.find_rgb(sdir, i), frames / f"f{i:03d}.png")
+        g = next(g for g in scene.images[i].gts if g.obj_id == 2)
+        boxes[f"f{i:03d}"] = {"2": [float(x) for x in g.info.bbox_obj]}
+    K = scene.images[ids[0]].K
+    (tmp_path / "K.json").write_text(json.dumps({"K": np.asarray(K).tolist()}))
+    (tmp_path / "boxes.json").write_text(json.dumps(boxes))
+    out = tmp_path / "out"
+    base = ["predict", "--run", str(run), "--obj-ids", "2", "--quiet", "--out", str(out)]
+    assert cli.main(base + ["--K", str(tmp_path / "K.json"), "--images", str(frames),
+                            "--boxes", str(tmp_path / "boxes.json"), "--batch", "1"]) == 0
+    recs = json.loads((out / "poses.json").read_text())["frames"]
+    assert [r["frame"] for r in recs] == [f"f{i:03d}" for i in ids]
+    est = Estimator.from_run(run)
+    for r, i in zip(recs, ids, strict=True):
+        want = est.predict(bop.load_image(sdir, i), K, [2], methods=["deephmappp"],
+                           boxes={2: np.asarray(boxes[f"f{i:03d}"]["2"])})[2]["deephmappp"]
+        got = r["objects"]["2"]["deephmappp"]
+        assert got["valid"] == want["valid"]
+        np.testing.assert_allclose(got["R"], want["R"], atol=1e-6)
+        np.testing.assert_allclose(got["t"], want["t"], atol=1e-3)
+        assert cv2.imread(str(out / "overlays" / f"f{i:03d}.png")).shape == (480, 640, 3)
+    rows = bop.read_results_csv(out / "deephmappp_predict.csv")
+    assert len(rows) == sum(r["objects"]["2"]["deephmappp"]["valid"] for r in recs)
+
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    (tmp_path / "K23.json").write_text(json.dumps([[1, 0, 0], [0, 1, 0]]))
+    (tmp_path / "cam.json").write_text(json.dumps({"fx": 572.4, "fy": 573.6, "cx": 160.0,
+                                                   "cy": 120.0, "width": 320, "height": 240}))
+    (tmp_path / "badboxes.json").write_text(json.dumps({"*": {"2": [1, 2, 3]}}))
+    img = ["--images", str(frames)]
+    for args, msg in (
+            (["--K", str(tmp_path / "K.json"), "--image", str(tmp_path / "bad.png")],
+             f"{tmp_path / 'bad.png'}: not a readable image"),
+            (["--K", str(tmp_path / "K23.json")] + img, "K23.json: K must be 3x3"),
+            (["--camera", str(tmp_path / "cam.json")] + img,
+             "frame f000: 640 x 480 px, but " + str(tmp_path / "cam.json") + " is for 320 x 240"),
+            (["--K", str(tmp_path / "K.json"), "--obj-ids", "7"] + img,
+             "objects [7] have no stage-1 model"),
+            (["--K", str(tmp_path / "K.json"), "--boxes", str(tmp_path / "badboxes.json")] + img,
+             "badboxes.json: frame '*', object '2'")):
+        capsys.readouterr()
+        assert cli.main(base + args) == 2, args
+        assert msg in capsys.readouterr().err, (args, msg)

@@ -135,6 +135,24 @@ def _cmd_eval(args):
     return 0
 
 
+def _cmd_predict(args):
+    """Poses on a user's frames (pipeline/predict.py)."""
+    from hmapjax.pipeline import predict as pr
+    from hmapjax.pipeline.estimator import Estimator
+
+    K, size = pr.read_camera(args.K or args.camera)
+    boxes = pr.read_boxes(args.boxes) if args.boxes else None
+    frames = pr.iter_frames(args.image, args.images, args.video)
+    est = Estimator.from_run(args.run)
+    records = pr.predict(est, frames, K, args.out, args.obj_ids, boxes, args.method, size,
+                         args.batch, progress=not args.quiet,
+                         camera_file=str(args.K or args.camera))
+    ok = sum(o[args.method]["valid"] for r in records for o in r["objects"].values())
+    print(f"{len(records)} frames, {ok} valid poses ({args.method}); wrote {args.out}/ "
+          f"(poses.json, {args.method}_predict.csv, overlays/)")
+    return 0
+
+
 def _cmd_zoo(args):
     """The shipped reference runs (hmapjax.zoo): list them, or verify their files and
     numbers."""
@@ -243,6 +261,25 @@ def build_parser():
     p.add_argument("--no-timings", action="store_true", help="skip the runtime table")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(fn=_cmd_eval)
+    p = sub.add_parser("predict", help="poses on your frames (an image, a folder of images "
+                                       "or a video): poses.json, a BOP CSV, overlays")
+    p.add_argument("--run", required=True, help="run folder (trained or zoo/)")
+    cam = p.add_mutually_exclusive_group(required=True)
+    cam.add_argument("--K", help="JSON: K as 3x3 (or 9 numbers; {'K': ...}, {'cam_K': ...})")
+    cam.add_argument("--camera", help="a BOP camera.json (fx, fy, cx, cy, width, height)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--image")
+    src.add_argument("--images", help="a folder of images (sorted by name)")
+    src.add_argument("--video")
+    p.add_argument("--obj-ids", type=int, nargs="+", default=None,
+                   help="objects to find (default: every one the run has a stage 1 for)")
+    p.add_argument("--boxes", default=None, help="JSON {frame name or '*': {obj_id: [x, y, w, "
+                   "h]}}; frames without one get the sliding-window search")
+    p.add_argument("--method", default="deephmappp")
+    p.add_argument("--batch", type=int, default=8, help="frames per batch")
+    p.add_argument("--out", required=True)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(fn=_cmd_predict)
     p = sub.add_parser("zoo", help="the shipped reference runs (zoo/): list, or verify "
                                    "their hashes and re-score a few windows of each")
     p.add_argument("action", choices=("list", "verify"))
@@ -278,7 +315,7 @@ def main(argv=None):
             )
 
             errors += (NonFiniteLossError, WorkdirLockedError, CheckpointError)
-        if args.command in ("eval", "zoo"):  # unknown methods, missing stages or runs,
+        if args.command in ("eval", "zoo", "predict"):  # unknown methods, missing stages or runs,
             errors += (ValueError, FileNotFoundError, KeyError)  # damaged files (RunError)
         if isinstance(e, errors):
             print(f"hmapjax: error: {e}", file=sys.stderr)

@@ -250,33 +250,49 @@ class Estimator:
         """
         check_image_camera(image, K)
         methods = list(methods or self.available_methods)
-        for m in methods:
-            be.check_method(m)
-        K = np.asarray(K, np.float64)
         out, times = {}, {}
         key = jax.random.PRNGKey(seed)
         for obj_id in obj_ids:
-            t0 = time.perf_counter()
-            if boxes is not None and obj_id in boxes:
-                box = np.asarray(boxes[obj_id], np.float64)
-            else:
-                box, _ = self.search_window(image, K, obj_id)
-            win, A = self.windows(image, K, obj_id, [box])
-            hm, A = self.heatmaps(obj_id, win, A)
-            hm = jax.block_until_ready(hm)
-            times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
-            corners = self.models_info[obj_id].corners
-            for m in methods:
-                self.nets(obj_id, m)  # a CorrNet of another box: an error
-                be.check_method(m, self.methods_for_object(obj_id))
-            r = be.run_methods(key, hm, A, K[None], corners, methods, config=self.config,
-                               times=times, **self.nets(obj_id))
-            res = {m: {"R": r[m]["R"][0], "t": r[m]["t"][0], "valid": bool(r[m]["ok"][0]),
-                       "score": float(np.mean(r[m]["selection"]["score"][0]))}
-                   for m in methods}
-            out[obj_id] = res
+            box = boxes.get(obj_id) if boxes is not None else None
+            r = self.predict_frames([image], K, obj_id, [box], methods, key, times)
+            out[obj_id] = {m: {"R": r[m]["R"][0], "t": r[m]["t"][0],
+                               "valid": bool(r[m]["valid"][0]), "score": float(r[m]["score"][0])}
+                           for m in methods}
         out["timings_ms"] = times
         return out
+
+    def predict_frames(self, images, K, obj_id: int, boxes, methods, key,
+                       times: dict | None = None) -> dict:
+        """One object in several frames of one camera, in one batch: boxes[i] the bbox
+        xywh of frame i (None: the sliding-window search there). -> {method: {R (F,3,3),
+        t (F,3), valid (F,), score (F,)}}; times (if given) gains each stage's ms, summed
+        over the frames."""
+        times = {} if times is None else times
+        K = np.asarray(K, np.float64)
+        self._stage1(obj_id)  # KeyError naming the object first
+        for m in methods:
+            be.check_method(m)
+            self.nets(obj_id, m)  # a CorrNet of another box: an error
+            be.check_method(m, self.methods_for_object(obj_id))
+        t0 = time.perf_counter()
+        wins, As = [], []
+        for image, box in zip(images, boxes, strict=True):
+            if box is None:
+                box, _ = self.search_window(image, K, obj_id)
+            w, A = self.windows(image, K, obj_id, [np.asarray(box, np.float64)])
+            wins.append(w)
+            As.append(A)
+        hm, A = self.heatmaps(obj_id, jnp.concatenate(wins), jnp.concatenate(As))
+        hm = jax.block_until_ready(hm)
+        times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
+        corners = self.models_info[obj_id].corners
+        Ks = np.broadcast_to(K, (len(wins), 3, 3))
+        r = be.run_methods(key, hm, A, Ks, corners, methods, config=self.config, times=times,
+                           **self.nets(obj_id))
+        return {m: {"R": np.asarray(r[m]["R"]), "t": np.asarray(r[m]["t"]),
+                    "valid": np.asarray(r[m]["ok"], bool),
+                    "score": np.asarray(r[m]["selection"]["score"]).mean(-1)}
+                for m in methods}
 
     def _stage1(self, obj_id: int) -> Stage1:
         if obj_id not in self.stage1:
