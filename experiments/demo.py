@@ -18,7 +18,10 @@
    DeepHMap (max + RANSAC) against DeepHMap++ (PG + CorrNet), the margin in windows with a
    95% paired-bootstrap interval; then each learned stage scored on held-out data
    (stages.md: stage 1 and the PG on val windows, CorrNet against RANSAC on synthetic
-   pools).
+   pools);
+6. the reference runs shipped in zoo/lmo-tiny (experiments/zoo.py: every object, trained
+   longer on the same lmo-tiny train split) on the same test windows, DeepHMap against
+   DeepHMap++ per object (experiments/table_pipeline.py's table), beside the demo's own.
 
 Finished stages are reused (a stage whose last checkpoint exists is not retrained; a
 killed one resumes). --quick runs each stage's `test` config (a few steps) on a few
@@ -133,17 +136,17 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     if dataset is None:
         data = out / "lmo-tiny"
         preset = demo_preset(quick)
-        log(f"[1/5] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
+        log(f"[1/6] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
             f"{preset.test_frames} test frames per scene) -> {data}")
         synthesize(data, preset, seed=0)
     else:
         data = Path(dataset)
-        log(f"[1/5] dataset {data}")
+        log(f"[1/6] dataset {data}")
     times["data"] = time.perf_counter() - t_all
     box = [f"--config.corrnet.obj_id={OBJ_ID}", f"--config.corrnet.dataset={data}"]
 
     s1 = out / "stage1" / f"obj_{OBJ_ID:06d}"
-    log(f"[2/5] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
+    log(f"[2/6] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
     t = time.perf_counter()
     _train("heatmap.py:test" if quick else "heatmap.py:demo",
            [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
@@ -156,7 +159,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
            s1, log, quick)
     times["stage 1"] = time.perf_counter() - t
 
-    log("[3/5] stage 2 (projection grouping) on stage 1's merged heatmaps")
+    log("[3/6] stage 2 (projection grouping) on stage 1's merged heatmaps")
     t = time.perf_counter()
     step = runs.latest_step(s1)
     caches = {"train": out / "grouping_cache", "val": out / "grouping_cache_val"}
@@ -174,7 +177,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
             "--config.grouping.heatmap_size=128"], out / "grouping", log, quick)
     times["stage 2"] = time.perf_counter() - t
 
-    log("[4/5] stage 3 (CorrNet, with and without correlation constraints)")
+    log("[4/6] stage 3 (CorrNet, with and without correlation constraints)")
     t = time.perf_counter()
     cn = box if quick else box + CORRNET_DEMO
     obj = f"obj_{OBJ_ID:06d}"
@@ -185,11 +188,12 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
            out / "corrnet_nocc" / obj, log, quick)
 
     times["stage 3"] = time.perf_counter() - t
-    log("[5/5] evaluation on the test split (oracle windows)")
+    log("[5/6] evaluation on the test split (oracle windows)")
     t = time.perf_counter()
     with warnings.catch_warnings():  # the other objects: the demo trains object 2 only
         warnings.filterwarnings("ignore", ".*have no stage-1 model")
-        ev = harness.evaluate(out, data, "test")
+        # --quick: no paper-size timing rows (their nets' compiles are ~30 s of the tests')
+        ev = harness.evaluate(out, data, "test", paper_size=not quick)
     dest = out / "eval" / report.bop_name(ev)
     summary = report.write_results(ev, dest, ev.timings_ms)
     log("")
@@ -204,9 +208,43 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     times["evaluation"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - t_all
     log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
+    if not quick:  # --quick: the tests' few frames; tests/test_zoo.py checks this step
+        log("[6/6] the reference runs of zoo/ on the same test windows")
+        t = time.perf_counter()
+        summary["zoo"] = zoo_table(data, out / "eval" / "zoo", log)
+        times["zoo"] = time.perf_counter() - t
+        times["total"] = time.perf_counter() - t_all
+    else:
+        log("[6/6] the reference runs of zoo/: skipped (--quick)")
+    log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
     log(f"All of it (synthetic data, not LineMOD) in {dest}/")
     summary["times_s"] = times
     return summary
+
+
+def zoo_title(run_dir: Path, data: Path) -> str:
+    """The zoo table's label: which run, its objects, how long it trained and on what."""
+    from hmapjax import zoo
+
+    m = zoo.read_manifest(run_dir)
+    minutes = sum(s["train_s"] or 0.0 for s in m["stages"].values()) / 60
+    return (f"Reference runs (zoo/{run_dir.name}: every stage of objects "
+            f"{', '.join(map(str, m['objects']))}, trained for {minutes:.0f} minutes on "
+            f"{m['hardware']}) on {data.name} test (synthetic), oracle windows")
+
+
+def zoo_table(data: Path, out: Path, log=print, run_dir=None) -> str:
+    """experiments/table_pipeline.py's table of the zoo's reference run (default
+    zoo/lmo-tiny) on data's test split, labelled by zoo_title, written to out."""
+    sys.path.insert(0, str(REPO / "experiments"))
+    import table_pipeline
+
+    from hmapjax import zoo
+
+    run_dir = Path(run_dir or zoo.ROOT / "lmo-tiny")
+    title = zoo_title(run_dir, data)
+    log(title)
+    return table_pipeline.run(run_dir, data, out=out, log=log, title=title, name="zoo")
 
 
 def main(argv=None):

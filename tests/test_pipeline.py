@@ -426,10 +426,12 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     from flax import nnx
 
     from hmapjax import runs, zoo
+    from hmapjax.pipeline.estimator import Estimator
 
     out, _ = demo_run
     dest = tmp_path / "zoo" / "quick"
-    stages = zoo.export_stages(out, dest, log=lambda *a: None)
+    stages = zoo.export_stages(out, dest, log=lambda *a: None, relative_to=out,
+                               models_info=Path(lmo_tiny) / "models" / "models_info.json")
     assert sorted(stages) == ["corrnet/obj_000002", "corrnet_nocc/obj_000002", "grouping",
                               "stage1/obj_000002"]
     spec = {"dataset": {"preset": "lmo-tiny", "seed": 3}, "split": "val",
@@ -438,7 +440,8 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     for rel, entry in stages.items():
         a, step, cfg = runs.restore_params(out / rel)
         b, step_b, cfg_b = runs.restore_params(dest / rel)
-        assert step == step_b == entry["step"] == runs.latest_step(dest / rel) and cfg == cfg_b
+        assert step == step_b == entry["step"] == runs.latest_step(dest / rel)
+        assert json.loads(json.dumps(cfg).replace(f"{out.resolve()}/", "")) == cfg_b
         _, pa, ra = nnx.split(a, nnx.Param, ...)
         _, pb, rb = nnx.split(b, nnx.Param, ...)
         for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
@@ -469,6 +472,11 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     assert cli.main(["zoo", "verify", str(dest)]) == 1
     assert f"{params}: damaged" in capsys.readouterr().out
     params.write_bytes(good)
+    info = dest / "models_info.json"  # shipped with the run: from_run reads it, checked
+    assert Estimator.from_run(dest).models_info == bop.load_models_info(info)
+    info.write_text(info.read_text() + " ")
+    with pytest.raises(runs.RunError, match=r"models_info\.json is damaged"):
+        Estimator.from_run(dest)
     config = dest / "grouping" / runs.CONFIG
     config.write_text(config.read_text().replace('"steps"', '"steps" ', 1))
     with pytest.raises(runs.RunError, match=r"grouping/config\.json is damaged"):
@@ -476,6 +484,7 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     config.unlink()
     (dest / "extra.txt").write_text("x")
     assert sorted(zoo.check_hashes(dest)) == sorted([
+        f"{info}: damaged (its sha256 differs from the manifest's)",
         f"{config}: missing (listed in the manifest)",
         f"{dest / 'extra.txt'}: not listed in the manifest"])
 

@@ -4,6 +4,7 @@
                                         seed, training time and hardware per stage), its
                                         validation numbers, the `verify` windows' numbers,
                                         and the sha256 of every file
+    zoo/<name>/models_info.json         its objects' boxes, diameters, symmetries
     zoo/<name>/stage1/obj_XXXXXX/       config.json + params.npz (runs.export_params)
     zoo/<name>/grouping/, corrnet/obj_XXXXXX/, corrnet_nocc/obj_XXXXXX/
 
@@ -25,6 +26,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from hmapjax import runs
+from hmapjax.pipeline.estimator import MODELS_INFO
 
 FORMAT = "hmapjax-zoo"
 VERSION = 1
@@ -50,10 +52,14 @@ def files_of(run_dir: Path) -> list[Path]:
                   if p.is_file() and p.name != runs.MANIFEST)
 
 
-def export_stages(src, dest, extra=None, log=print) -> dict:
+def export_stages(src, dest, extra=None, log=print, models_info=None,
+                  relative_to=None) -> dict:
     """Every stage run of the run folder `src` (runs.find_stages) as parameters only
     (runs.export_params, float16) at the same relative path under `dest` (replaced).
-    extra(rel, workdir) -> dict: more of each stage's manifest entry. -> {rel: entry}."""
+    extra(rel, workdir) -> dict: more of each stage's manifest entry. models_info: a
+    models_info.json to ship beside them (Estimator.from_run reads it, so the run needs
+    no dataset on disk); relative_to: a folder whose prefix is cut from the configs' paths
+    (the exporting machine's). -> {rel: entry}."""
     import shutil
 
     src, dest = Path(src), Path(dest)
@@ -67,10 +73,16 @@ def export_stages(src, dest, extra=None, log=print) -> dict:
         rel = wd.relative_to(src).as_posix()
         info = runs.export_params(wd, dest / rel)
         cfg = runs.read_config(wd)
+        if relative_to is not None:
+            text = (dest / rel / runs.CONFIG).read_text()
+            runs.write_text(dest / rel / runs.CONFIG,
+                            text.replace(str(Path(relative_to).resolve()) + "/", ""))
         out[rel] = {**info, "task": cfg["task"], "steps": cfg["steps"],
                     "last_eval": runs.last_eval(wd), **(extra(rel, wd) if extra else {})}
         log(f"  {rel}: step {info['step']}, {info['n_params']:,} parameters, "
             f"{info['bytes'] / 1e6:.2f} MB")
+    if models_info is not None:
+        shutil.copy(models_info, dest / MODELS_INFO)
     return out
 
 

@@ -47,6 +47,8 @@ STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet"
 BOX_TOL_MM = 0.01
 """A CorrNet serves an object when its box's mins and sizes equal the object's within this
 (mm): the values are copied from models_info.json, so they agree to rounding."""
+MODELS_INFO = "models_info.json"
+"""A run folder's own copy of its objects' models_info (zoo runs ship one)."""
 SEARCH_DEPTHS_MM = (600.0, 850.0, 1150.0)
 """Sliding-window search: object depths whose window sizes are tried (LineMOD's range)."""
 SEARCH_PATCHES = 16
@@ -144,8 +146,15 @@ class Estimator:
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
         """Every stage found in a run folder (module docstring for the layout). Raises
-        FileNotFoundError when it holds no stage-1 run at all."""
+        FileNotFoundError when it holds no stage-1 run at all. models_info: default the
+        run folder's own models_info.json when it ships one (a zoo run: its objects'
+        boxes, diameters and symmetries, checked against its manifest), else each stage-1
+        run's dataset's."""
         found = runs.find_stages(run_dir)
+        own = Path(run_dir) / MODELS_INFO
+        if models_info is None and own.is_file():
+            runs.check_files(run_dir, (MODELS_INFO,))
+            models_info = bop.load_models_info(own)
         if not found["stage1"]:
             raise FileNotFoundError(
                 f"{run_dir}: no stage-1 run (a stage1/obj_XXXXXX/ train workdir of task "
