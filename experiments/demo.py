@@ -206,16 +206,14 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
                       "\n\n" + stages + "\n")
     log("Each stage on its own held-out data (synthetic):\n" + stages)
     times["evaluation"] = time.perf_counter() - t
-    times["total"] = time.perf_counter() - t_all
-    log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
     if not quick:  # --quick: the tests' few frames; tests/test_zoo.py checks this step
         log("[6/6] the reference runs of zoo/ on the same test windows")
         t = time.perf_counter()
         summary["zoo"] = zoo_table(data, out / "eval" / "zoo", log)
         times["zoo"] = time.perf_counter() - t
-        times["total"] = time.perf_counter() - t_all
     else:
         log("[6/6] the reference runs of zoo/: skipped (--quick)")
+    times["total"] = time.perf_counter() - t_all
     log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
     log(f"All of it (synthetic data, not LineMOD) in {dest}/")
     summary["times_s"] = times

@@ -38,8 +38,8 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 def lmo_tiny(tmp_path_factory):
     """`hmapjax synth --preset lmo-tiny --seed 3`, written once per test run (~25 s): under
     xdist in the run's shared temporary folder, by the first worker that asks while the
-    others wait on a lock (the second finds it made: synth keeps finished scenes). Tests
-    read it and never change it."""
+    others wait on a lock and then use it as it is (a marker file says it is finished).
+    Tests read it and never change it."""
     import fcntl
 
     from hmapjax import cli
@@ -48,11 +48,14 @@ def lmo_tiny(tmp_path_factory):
     base = tmp_path_factory.getbasetemp()
     root = base.parent if shared else base  # pytest-N/, common to this run's workers
     out = root / "lmo-tiny-seed3"
+    done = root / "lmo-tiny-seed3.done"  # written once synth has finished: never rewritten
     with open(root / "lmo-tiny-seed3.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out), "--seed",
-                             "3"]) == 0
+            if not done.exists():
+                assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out),
+                                 "--seed", "3"]) == 0
+                done.touch()
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return out

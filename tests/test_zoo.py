@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hmapjax import cli, runs, zoo
+from hmapjax import bop, cli, runs, zoo
 
 REPO = Path(__file__).resolve().parent.parent
 BUDGET_BYTES = 20e6
@@ -24,7 +24,8 @@ def _shipped():
     return rows
 
 
-def test_the_zoo_ships_every_stage_of_every_object_in_float16_within_budget(capsys):
+def test_the_zoo_ships_every_stage_of_every_object_in_float16_within_budget(capsys, tmp_path,
+                                                                            monkeypatch):
     rows = {r["name"]: r for r in _shipped()}
     assert "lmo-tiny" in rows
     assert sum(r["bytes"] for r in rows.values()) <= BUDGET_BYTES
@@ -45,6 +46,14 @@ def test_the_zoo_ships_every_stage_of_every_object_in_float16_within_budget(caps
         assert floats == {np.dtype(np.float16)}, rel
     assert cli.main(["zoo", "list"]) == 0
     assert f"{run}: objects [1, 2, 3, 4, 5]" in capsys.readouterr().out
+    # a dataset of fewer objects (lm-tiny's 1-3): the run's own models_info gives the rest,
+    # nothing is read from the training machine's folders (not on a fresh clone)
+    from hmapjax.pipeline.estimator import Estimator
+
+    monkeypatch.chdir(tmp_path)
+    own = bop.load_models_info(run / "models_info.json")
+    est = Estimator.from_run(run, models_info={1: own[1]})
+    assert est.models_info == own and sorted(est.stage1) == m["objects"]
 
 
 def _module(name):
@@ -66,6 +75,12 @@ def test_every_shipped_run_matches_its_hashes_and_reproduces_its_verify_windows(
         ev = zoo.rescore(run, lmo_tiny, spec)
         got = zoo.verify_numbers(ev)
         assert zoo.compare(got, spec["numbers"], str(run)) == []
+        short = {o: {**v, "proj2d_px": {"deephmap": v["proj2d_px"]["deephmap"][:1]}}
+                 for o, v in got.items()}  # a method missing, a window missing: named
+        assert any("deephmappp: 0 windows re-scored" in p
+                   for p in zoo.compare(short, spec["numbers"], "x"))
+        assert any("deephmap: 1 windows re-scored" in p
+                   for p in zoo.compare(short, spec["numbers"], "x"))
         # and the numbers are the method's, not noise: stage 1 places the corners (the
         # median object's median peak error a few px; chance is ~30 px)
         assert np.median([o["peak_err_px"] for o in got.values()]) < 10.0

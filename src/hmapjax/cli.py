@@ -140,6 +140,8 @@ def _cmd_predict(args):
     from hmapjax.pipeline import predict as pr
     from hmapjax.pipeline.estimator import Estimator
 
+    if args.batch < 1:
+        raise pr.PredictError(f"--batch must be at least 1, got {args.batch}")
     K, size = pr.read_camera(args.K or args.camera)
     boxes = pr.read_boxes(args.boxes) if args.boxes else None
     frames = pr.iter_frames(args.image, args.images, args.video)
@@ -169,6 +171,8 @@ def _cmd_zoo(args):
                   f"{r['train_s'] / 60:.0f} min on {r['hardware']}")
         return 0
     names = args.runs or [r["path"] for r in zoo.list_runs(root)]
+    if not names:
+        raise FileNotFoundError(f"no zoo runs under {root} to verify")
     failed = 0
     for name in names:
         run = Path(name) if Path(name).is_dir() else root / name

@@ -28,6 +28,8 @@ import dataclasses
 import json
 import re
 import warnings
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -179,10 +181,12 @@ def sha256(path) -> str:
     return h.hexdigest()
 
 
-def _manifest_of(workdir: Path) -> tuple[Path, dict] | None:
-    """The manifest.json one or two folders above workdir (or in it), with its folder."""
-    for root in (workdir, workdir.parent, workdir.parent.parent):
-        path = root / MANIFEST
+def _manifest_of(workdir: Path, root=None) -> tuple[Path, dict] | None:
+    """The manifest.json one or two folders above workdir (in `root` when given), with its
+    folder."""
+    places = (workdir.parent, workdir.parent.parent) if root is None else (Path(root),)
+    for folder in places:
+        path = folder / MANIFEST
         if path.is_file():
             try:
                 m = json.loads(path.read_text())
@@ -191,15 +195,16 @@ def _manifest_of(workdir: Path) -> tuple[Path, dict] | None:
             if not isinstance(m, dict) or not isinstance(m.get("files"), dict):
                 raise RunError(f"{path}: a manifest needs a 'files' object "
                                f"{{relative path: sha256}}")
-            return root, m
+            return folder, m
     return None
 
 
-def check_files(workdir, names=(CONFIG, PARAMS)) -> None:
-    """Check workdir's files against the sha256 of the manifest above it (nothing to check
-    without one). RunError naming the file when it is damaged, missing or unlisted."""
+def check_files(workdir, names=(CONFIG, PARAMS), root=None) -> None:
+    """Check workdir's files against the sha256 of the manifest one or two folders above
+    it (in `root` when given; nothing to check without one). RunError naming the file when
+    it is damaged, missing or unlisted."""
     workdir = Path(workdir)
-    found = _manifest_of(workdir)
+    found = _manifest_of(workdir, root)
     if found is None:
         return
     root, m = found
@@ -225,7 +230,7 @@ def _exported_step(workdir: Path) -> int:
     try:
         with np.load(path) as z:
             return int(z[STEP_KEY])
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise RunError(f"{path}: unreadable exported parameters ({e})") from None
 
 
@@ -257,17 +262,17 @@ def export_params(workdir, dest, *, dtype="float16", best: bool = False) -> dict
 
 
 def _restore_exported(workdir: Path, graphdef, params, rest) -> tuple:
-    """(model, step) from workdir/params.npz into the abstract state, each leaf cast to the
-    model's dtype; RunError naming the file and key when one is missing or misshapen."""
+    """(model, step) from workdir/params.npz (its hash checked by the caller) into the
+    abstract state, each leaf cast to the model's dtype; RunError naming the file and key
+    when one is missing or misshapen."""
     import jax
     import numpy as np
     from flax import nnx
 
-    check_files(workdir)
     path = workdir / PARAMS
     try:
         z = dict(np.load(path))
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise RunError(f"{path}: unreadable exported parameters ({e})") from None
     trees = []
     for prefix, tree in (("params", params), ("rest", rest)):
@@ -335,13 +340,16 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
     from flax import nnx
 
     workdir = Path(workdir)
+    exported = not ckpt.saved_steps(workdir / CHECKPOINTS) and (workdir / PARAMS).is_file()
+    if exported:  # a damaged config is named as such, before it builds a net
+        check_files(workdir)
     cfg = read_config(workdir)
     if task is not None and cfg.get("task") != task:
         raise RunError(f"{workdir}: a run of task {cfg.get('task')!r}, expected {task!r}")
     cls, net = _net(cfg.get("task"), cfg, workdir)
     abstract = nnx.eval_shape(lambda: cls(net, rngs=nnx.Rngs(0)))
     graphdef, params, rest = nnx.split(abstract, nnx.Param, ...)
-    if not ckpt.saved_steps(workdir / CHECKPOINTS) and (workdir / PARAMS).is_file():
+    if exported:
         model, step = _restore_exported(workdir, graphdef, params, rest)
         return Restored(model, step, cfg)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])

@@ -48,8 +48,8 @@ class ZooError(ValueError):
 
 def files_of(run_dir: Path) -> list[Path]:
     """Every file of the run but its manifest, sorted."""
-    return sorted(p for p in Path(run_dir).rglob("*")
-                  if p.is_file() and p.name != runs.MANIFEST)
+    run_dir = Path(run_dir)
+    return sorted(p for p in run_dir.rglob("*") if p.is_file() and p != run_dir / runs.MANIFEST)
 
 
 def export_stages(src, dest, extra=None, log=print, models_info=None,
@@ -131,7 +131,7 @@ def list_runs(root=ROOT) -> list[dict]:
         rows.append({"name": path.parent.name, "path": str(path.parent),
                      "objects": m.get("objects", []), "stages": len(m["stages"]),
                      "bytes": size, "commit": m.get("commit", "?"),
-                     "train_s": sum(s.get("train_s", 0.0) for s in m["stages"].values()),
+                     "train_s": sum(s.get("train_s") or 0.0 for s in m["stages"].values()),
                      "hardware": m.get("hardware", "?"), "val": m.get("val", {})})
     return rows
 
@@ -155,6 +155,14 @@ def check_hashes(run_dir) -> list[str]:
     return problems
 
 
+BIG = 1e6
+"""verify's stand-in for a NaN or infinite error (px)."""
+
+
+def _finite(x):
+    return np.minimum(np.nan_to_num(np.asarray(x, np.float64), nan=BIG, posinf=BIG), BIG)
+
+
 def verify_numbers(ev) -> dict:
     """The numbers verify compares, of an evaluation (harness.evaluate): per object the
     median peak error (px) of the windows whose heatmaps it kept, and per method every
@@ -165,10 +173,11 @@ def verify_numbers(ev) -> dict:
     for obj_id, r in ev.objects.items():
         hm = r.heatmaps
         err = peak_errors(hm, SimpleNamespace(uv=r.uv_gt[: len(hm)]), hm.shape[1])
-        out[str(obj_id)] = {
+        out[str(obj_id)] = {  # NaN and inf (nothing found, no pose) as BIG: comparable
             "windows": [list(map(int, i)) for i in r.ids],
-            "peak_err_px": float(np.nanmedian(err)),
-            "proj2d_px": {m: [round(float(x), 4) for x in np.minimum(p["proj2d_px"], 1e6)]
+            "peak_err_px": float(_finite(np.nanmedian(err) if np.isfinite(err).any()
+                                         else np.nan)),
+            "proj2d_px": {m: [round(float(x), 4) for x in _finite(p["proj2d_px"])]
                           for m, p in r.poses.items()}}
     return out
 
@@ -202,7 +211,8 @@ def _close(got: float, want: float) -> bool:
 
 def compare(got: dict, want: dict, where: str) -> list[str]:
     """The verify numbers `got` against the manifest's `want` -> the differences."""
-    problems = []
+    problems = [f"{where}: object {o} was re-scored but is not in the manifest"
+                for o in got if o not in want]
     for obj, w in want.items():
         g = got.get(obj)
         if g is None:
@@ -216,7 +226,11 @@ def compare(got: dict, want: dict, where: str) -> list[str]:
             problems.append(f"{where}: object {obj} median peak error {g['peak_err_px']:.3f} "
                             f"px, the manifest says {w['peak_err_px']:.3f}")
         for m, errs in w["proj2d_px"].items():
-            for i, (a, b) in enumerate(zip(g["proj2d_px"].get(m, []), errs, strict=False)):
+            if len(g["proj2d_px"].get(m, [])) != len(errs):
+                problems.append(f"{where}: object {obj}, {m}: {len(g['proj2d_px'].get(m, []))}"
+                                f" windows re-scored, the manifest has {len(errs)}")
+                continue
+            for i, (a, b) in enumerate(zip(g["proj2d_px"][m], errs, strict=True)):
                 if not _close(a, b):
                     problems.append(f"{where}: object {obj}, {m}, window {i}: 2-D error "
                                     f"{a:.3f} px, the manifest says {b:.3f}")

@@ -183,6 +183,8 @@ def merge_caches(sources: Iterable, directory) -> Path:
     sources = [Path(s) for s in sources]
     if not sources:
         raise HeatmapCacheError(f"{directory}: no caches to merge")
+    if any(s.resolve() == Path(directory).resolve() for s in sources):
+        raise HeatmapCacheError(f"{directory}: the merged cache cannot be one of its sources")
     metas = [read_manifest(s)["source"] for s in sources]
 
     def chunks():

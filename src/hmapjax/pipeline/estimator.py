@@ -146,15 +146,15 @@ class Estimator:
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
         """Every stage found in a run folder (module docstring for the layout). Raises
-        FileNotFoundError when it holds no stage-1 run at all. models_info: default the
-        run folder's own models_info.json when it ships one (a zoo run: its objects'
-        boxes, diameters and symmetries, checked against its manifest), else each stage-1
-        run's dataset's."""
+        FileNotFoundError when it holds no stage-1 run at all. models_info: the data's
+        objects; the run folder's own models_info.json (a zoo run ships one: its objects'
+        boxes, diameters and symmetries, checked against its manifest) gives those it
+        lacks, else each stage-1 run's dataset's."""
         found = runs.find_stages(run_dir)
         own = Path(run_dir) / MODELS_INFO
-        if models_info is None and own.is_file():
-            runs.check_files(run_dir, (MODELS_INFO,))
-            models_info = bop.load_models_info(own)
+        if own.is_file():  # the objects models_info lacks (a dataset of fewer objects)
+            runs.check_files(run_dir, (MODELS_INFO,), root=run_dir)
+            models_info = {**bop.load_models_info(own), **(models_info or {})}
         if not found["stage1"]:
             raise FileNotFoundError(
                 f"{run_dir}: no stage-1 run (a stage1/obj_XXXXXX/ train workdir of task "

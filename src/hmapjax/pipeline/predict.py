@@ -183,7 +183,7 @@ def predict(est, frames, K, out, obj_ids=None, boxes=None, method: str = "deephm
         times = {}
         t0 = time.perf_counter()
         per_obj = {o: est.predict_frames(
-            [im for _, im in chunk], K, o, [boxes.get(n, boxes.get("*", {})).get(o)
+            [im for _, im in chunk], K, o, [{**boxes.get("*", {}), **boxes.get(n, {})}.get(o)
                                             for n, _ in chunk], [method], key, times)[method]
                    for o in obj_ids}
         ms = 1e3 * (time.perf_counter() - t0) / len(chunk)
