@@ -473,7 +473,10 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
     assert f"{params}: damaged" in capsys.readouterr().out
     params.write_bytes(good)
     info = dest / "models_info.json"  # shipped with the run: from_run reads it, checked
-    assert Estimator.from_run(dest).models_info == bop.load_models_info(info)
+    def boxes(mi):
+        return {o: (v.mins.tolist(), v.sizes.tolist(), v.diameter) for o, v in mi.items()}
+
+    assert boxes(Estimator.from_run(dest).models_info) == boxes(bop.load_models_info(info))
     info.write_text(info.read_text() + " ")
     with pytest.raises(runs.RunError, match=r"models_info\.json is damaged"):
         Estimator.from_run(dest)

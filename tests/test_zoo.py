@@ -53,7 +53,10 @@ def test_the_zoo_ships_every_stage_of_every_object_in_float16_within_budget(caps
     monkeypatch.chdir(tmp_path)
     own = bop.load_models_info(run / "models_info.json")
     est = Estimator.from_run(run, models_info={1: own[1]})
-    assert est.models_info == own and sorted(est.stage1) == m["objects"]
+    def boxes(mi):
+        return {o: (v.mins.tolist(), v.sizes.tolist(), v.diameter) for o, v in mi.items()}
+
+    assert boxes(est.models_info) == boxes(own) and sorted(est.stage1) == m["objects"]
 
 
 def _module(name):
