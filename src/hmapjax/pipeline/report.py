@@ -294,9 +294,9 @@ def _grouping_figure(ev, path, n=2, max_rows=8):
 
 
 def _overlays(ev, path, frames):
-    """Up to `frames` frames, each zoomed on the GT box of one window: the GT box (red) and the estimates of
-    DeepHMap++ (blue) and DeepHMap (dashed orange), whichever ran and found a pose, with
-    their 2-D errors in the title and a legend."""
+    """Up to `frames` frames, each zoomed on the GT box of one window: the GT box (red)
+    and the estimates of DeepHMap++ (blue) and DeepHMap (dashed orange), whichever ran and
+    found a pose, with their 2-D errors in the title and a legend."""
     from matplotlib.lines import Line2D
 
     tiles = []
