@@ -3,6 +3,7 @@ Tolerances: float32; exact equality where the code promises it (identity at zero
 strength, zero loss for a perfect prediction)."""
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,7 @@ import optax
 import pytest
 from flax import nnx
 
-from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, global_max
+from hmapjax.data.heatmaps import SIGMA, corner_heatmaps, global_max, merge_heatmaps
 from hmapjax.data.patches import patch_target_mask, sample_patches
 from hmapjax.models import (
     AugmentConfig,
@@ -27,8 +28,13 @@ from hmapjax.models import (
     hourglass_config,
     init,
 )
-from hmapjax.models.hourglass import output_uv, window_maps
-from hmapjax.pipeline.stage1 import window_heatmaps
+from hmapjax.models.hourglass import (
+    merged_window_maps,
+    output_uv,
+    resize_matrix,
+    window_maps,
+)
+from hmapjax.pipeline.stage1 import merged_heatmaps, window_heatmaps
 
 
 def _batch(config, B, seed=0):
@@ -327,6 +333,92 @@ def test_merge_of_coarse_outputs_is_the_mean_of_their_window_maps():
     merged = window_heatmaps(fake_apply, None, window, 16, P, "grid")
     per_patch = np.asarray(window_maps(maps, jnp.zeros((16, 2), jnp.int32), config))
     np.testing.assert_allclose(merged, per_patch.mean(0), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("sizes", [(24, 96), (16, 64), (8, 8)])
+def test_resize_matrix_is_jax_image_resize(sizes):
+    # the cubic resize is M @ X @ M^T per channel, M = the resized identity (the identity
+    # itself without a resize)
+    n_in, n_out = sizes
+    x = np.random.default_rng(n_in).standard_normal((n_in, n_in, 3)).astype(np.float32)
+    m = resize_matrix(n_in, n_out)
+    assert m.shape == (n_out, n_in) and m.dtype == np.float32
+    want = np.asarray(jax.image.resize(jnp.asarray(x), (n_out, n_out, 3), "cubic"))
+    got = np.einsum("ia,abc,jb->ijc", m.astype(np.float64), x, m.astype(np.float64))
+    np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())
+    if n_in == n_out:
+        np.testing.assert_array_equal(m, np.eye(n_in))
+
+
+_MERGE_CONFIGS = {
+    "cpu": hourglass_config("cpu"),  # canvas 96 at stride 4: resize + placement
+    "canvas_stride1": dataclasses.replace(hourglass_config("tiny"), canvas=40,
+                                          output_stride=1, decoder_widths=(16, 16)),
+    "canvas_stride2": dataclasses.replace(hourglass_config("cpu"), output_stride=2,
+                                          decoder_widths=(16, 16)),
+    "window_stride4": dataclasses.replace(hourglass_config("tiny"), output_stride=4,
+                                          decoder_widths=(16,)),
+    "window_stride1": hourglass_config("tiny"),  # no resize, no placement
+}
+
+
+@pytest.mark.parametrize("name", sorted(_MERGE_CONFIGS))
+def test_fused_merge_equals_the_mean_of_window_maps(name):
+    # merged_window_maps == merge_heatmaps(window_maps(...)) to float32 rounding, plain and
+    # weighted (bool, float, all zero), for offsets at both ends of the window and random,
+    # one window and a batch of windows
+    config = _MERGE_CONFIGS[name]
+    S, P, side = config.heatmap_size, config.patch_size, config.output_size
+    rng = np.random.default_rng(len(name))
+    W, n = 2, 12
+    out = jnp.asarray(rng.standard_normal((W, n, side, side, 8)), jnp.float32)
+    offsets = rng.integers(0, S - P + 1, (W, n, 2))
+    offsets[:, :6] = [[0, 0], [S - P, S - P], [0, S - P], [S - P, 0], [1, S - P - 1],
+                      [S - P - 1, 1]]
+    offsets = jnp.asarray(offsets, jnp.int32)
+    per_patch = jax.vmap(lambda o, f: window_maps(o, f, config))(out, offsets)
+    want = merge_heatmaps(per_patch)
+    tol = 1e-5 * float(jnp.abs(want).max())
+    fused = jax.jit(merged_window_maps, static_argnums=2)
+    got = fused(out, offsets, config)
+    assert got.shape == (W, S, S, 8) and got.dtype == jnp.float32
+    np.testing.assert_allclose(got, want, atol=tol)
+    np.testing.assert_allclose(fused(out[0], offsets[0], config), want[0], atol=tol)
+    for w in (rng.random((W, n)) > 0.5, rng.random((W, n)).astype(np.float32),
+              np.zeros((W, n), bool)):
+        w = jnp.asarray(w)
+        np.testing.assert_allclose(merged_window_maps(out, offsets, config, w),
+                                   merge_heatmaps(per_patch, w), atol=tol)
+
+
+def test_merged_heatmaps_fused_equals_the_per_patch_path():
+    # stage 1's inference (merged_heatmaps: raw outputs, fused merge) against the per-patch
+    # path it replaced (window_heatmaps with window_maps in apply), with the same patches:
+    # grid, and random with merged_heatmaps' keys (chunk i of 2 windows: the split of
+    # fold_in(PRNGKey(seed), i), the last chunk padded)
+    config = hourglass_config("cpu")
+    graphdef, state = init(config, jax.random.key(3))
+    S, P = config.heatmap_size, config.patch_size
+    windows = jax.random.uniform(jax.random.key(4), (3, S, S, 3), jnp.float32)
+    keys = jnp.concatenate([jax.random.split(jax.random.fold_in(jax.random.PRNGKey(5), i))
+                            for i in (0, 2)])[:3]
+
+    def raw(patches, offsets):
+        return nnx.merge(graphdef, state)(patches, offsets)
+
+    def per_patch(patches, offsets):
+        return window_maps(raw(patches, offsets), offsets, config)
+
+    for mode in ("grid", "random"):
+        got = merged_heatmaps(graphdef, state, windows, 9, P, mode, chunk=2, seed=5)
+        one = partial(window_heatmaps, n_patches=9, patch_size=P, mode=mode)
+        want = jax.jit(jax.vmap(lambda w, k, f=one: f(per_patch, k, w)))(windows, keys)
+        tol = 1e-5 * float(jnp.abs(want).max())
+        np.testing.assert_allclose(got, want, atol=tol)
+    # window_heatmaps' own fused form: raw outputs and the net's config
+    np.testing.assert_allclose(window_heatmaps(raw, None, windows[0], 9, P, "grid", config),
+                               merged_heatmaps(graphdef, state, windows[:1], 9, P)[0],
+                               atol=tol)
 
 
 def test_bfloat16_mixed_precision_matches_float32():

@@ -54,7 +54,8 @@ The choices the papers leave open, and ours:
   its last stages, at 64 x 64 or 128 x 128 with few channels, are most of the FLOPs and
   run at a fraction of the cores' rate. The targets are drawn at the output's pixels
   (output_uv, sigma / stride), and window_maps upsamples each output bicubically to the
-  window before the merge (linear, so the merge is still the mean of the patches' maps).
+  window before the merge (linear, so the merge is still the mean of the patches' maps;
+  inference fuses the two, merged_window_maps).
 * Patch-relative output (`canvas` > 0). The output is a canvas x canvas map centred on
   the patch, i.e. where the corners lie relative to the patch, and window_maps moves it
   to the patch's offset in the window (zeros where it does not reach) before the merge.
@@ -70,10 +71,11 @@ The choices the papers leave open, and ours:
 
 import dataclasses
 import math
-from functools import partial
+from functools import cache, partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from hmapjax.geometry.box import NUM_CORNERS
@@ -472,6 +474,74 @@ def window_maps(out, offsets, config: HourglassConfig):
         return jax.lax.dynamic_slice(m, (st[0], st[1], 0), (S, S, C))
 
     return jax.vmap(place)(xp, start)
+
+
+@cache
+def resize_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float32 M such that jax.image.resize(x, ..., "cubic") from n_in to
+    n_out samples along an axis is M @ x along that axis (the resize is linear and
+    separable: M is the resized identity); the identity when n_out == n_in. A read-only
+    numpy constant, computed once per size pair (also when first asked under a trace)."""
+    if n_in == n_out:
+        m = np.eye(n_in, dtype=np.float32)
+    else:
+        with jax.ensure_compile_time_eval():
+            m = np.asarray(jax.image.resize(jnp.eye(n_in, dtype=jnp.float32), (n_out, n_in),
+                                            "cubic"), np.float32)
+    m.setflags(write=False)
+    return m
+
+
+def _merge_coefficients(weights):
+    """(...,n) float32 per-patch factors of data.heatmaps.merge_heatmaps' weighted mean:
+    w / sum(w), zeros where the weights sum to 0; None without weights (a plain mean)."""
+    if weights is None:
+        return None
+    w = jnp.asarray(weights).astype(jnp.float32)
+    total = jnp.sum(w, axis=-1, keepdims=True)
+    return jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 0.0)
+
+
+def merged_window_maps(out, offsets, config: HourglassConfig, weights=None):
+    """The merge of the net's outputs as window heatmaps, fused: out (...,n,S',S',C),
+    offsets (...,n,2), weights (...,n) optional -> (...,S,S,C) float32, equal (to float32
+    rounding) to data.heatmaps.merge_heatmaps(window_maps(out, offsets, config), weights)
+    without its n resized, padded canvases.
+
+    window_maps is linear and separable: patch i's window map is, per channel,
+    R_i @ X_i @ K_i^T, where R_i (S,S') is the rows of the (zero-padded) resize matrix
+    (resize_matrix) that fall in the window at the canvas's origin (row), K_i the same for
+    the columns; the merge is sum_i c_i R_i X_i K_i^T (c_i = 1/n or the normalised weight).
+    Columns are contracted first (per patch, S' -> S), then rows and the patch sum in one
+    product. Without a canvas the patches share one resize, applied to their mean."""
+    c = config
+    if out.ndim > 4:  # leading batch axes (windows)
+        if weights is None:
+            return jax.vmap(lambda o, f: merged_window_maps(o, f, c))(out, offsets)
+        return jax.vmap(lambda o, f, w: merged_window_maps(o, f, c, w))(out, offsets, weights)
+    n, side = out.shape[0], out.shape[1]
+    x = out.astype(jnp.float32)
+    coef = _merge_coefficients(weights)
+    hi = jax.lax.Precision.HIGHEST  # jax.image.resize's
+    S = c.heatmap_size
+    if not c.canvas:
+        mean = jnp.mean(x, 0) if coef is None else jnp.einsum("n,nabc->abc", coef, x,
+                                                               precision=hi)
+        if side == S:
+            return mean
+        m = jnp.asarray(resize_matrix(side, S))
+        y = jnp.einsum("abc,jb->ajc", mean, m, precision=hi)
+        return jnp.einsum("ia,ajc->ijc", m, y, precision=hi)
+    mpad = jnp.pad(jnp.asarray(resize_matrix(side, c.canvas)), ((S, S), (0, 0)))
+    start = S - canvas_origin(offsets, c).astype(jnp.int32)  # padded row of window px 0
+
+    def rows(st):  # (n,) -> (n,S,S'): the canvas rows window pixels 0..S-1 read
+        return jax.vmap(lambda s0: jax.lax.dynamic_slice(mpad, (s0, 0), (S, side)))(st)
+
+    pr, pc = rows(start[:, 0]), rows(start[:, 1])
+    pr = pr * (1.0 / n if coef is None else coef[:, None, None])
+    y = jnp.einsum("nabc,njb->najc", x, pc, precision=hi)  # (n,S',S,C)
+    return jnp.einsum("nia,najc->ijc", pr, y, precision=hi)
 
 
 @partial(jax.jit, static_argnames=("train",))

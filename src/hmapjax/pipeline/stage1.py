@@ -8,7 +8,9 @@ every part of the window is seen equally); both are static-shape.
 `apply(patches (n,P,P,3), offsets (n,2) int32) -> (n,S,S,8)` is the network as a pure
 function (e.g. the hourglass merged from its nnx state inside a jit), so window_heatmaps
 knows nothing of parameters or checkpoints; merged_heatmaps runs an nnx (graphdef, state)
-split over many windows in fixed-size chunks.
+split over many windows in fixed-size chunks, its apply returning the net's raw outputs
+(coarse, patch-relative) and the merge fused (models.hourglass.merged_window_maps: the
+per-patch resize, pad and placement of window_maps were two thirds of stage 1's time).
 
 The back-end (pipeline/backend.py) works on BACKEND_SIZE = 128 px windows, the paper's, so
 its radii (POI R = 10 px, the 10 px FPS criterion) and the PG grid keep their meaning
@@ -27,7 +29,7 @@ from flax import nnx
 
 from hmapjax.data.heatmaps import merge_heatmaps
 from hmapjax.data.patches import sample_patches
-from hmapjax.models.hourglass import window_maps
+from hmapjax.models.hourglass import HourglassConfig, merged_window_maps
 from hmapjax.scales import REFERENCE_SIZE
 
 BACKEND_SIZE = REFERENCE_SIZE  # scales owns the 128 px
@@ -51,9 +53,13 @@ def _patches_at(window, offsets, size):
     return jax.vmap(one)(offsets)
 
 
-def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: str = "random"):
+def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: str = "random",
+                    config: HourglassConfig | None = None):
     """Merged heatmaps (S,S,8) of one window (S,S,3) from n_patches patches: the mean of
-    apply's per-patch maps, which must be in window coordinates (models.hourglass.window_maps).
+    apply's per-patch maps. Without `config`, apply's maps must be in window coordinates
+    (models.hourglass.window_maps); with the net's HourglassConfig, apply returns the
+    net's raw outputs (n,S',S',8) and they are merged by models.hourglass.merged_window_maps
+    (the same mean, fused: no per-patch window maps).
 
     mode "random": uniform positions from `key` (data.patches.sample_patches); "grid":
     grid_offsets (key unused). Jit/vmap-safe with n_patches, patch_size, mode static.
@@ -67,26 +73,30 @@ def window_heatmaps(apply, key, window, n_patches: int, patch_size: int, mode: s
         patches = _patches_at(window, offsets, patch_size)
     else:
         raise ValueError(f"unknown patch sampling mode {mode!r}; use 'random' or 'grid'")
+    if config is not None:
+        return merged_window_maps(apply(patches, offsets), offsets, config)
     return merge_heatmaps(apply(patches, offsets))
 
 
 @partial(jax.jit, static_argnums=(0, 3, 4, 5))
 def _merged_chunk(graphdef, state, images, n_patches, patch_size, mode, key):
+    config = nnx.merge(graphdef, state).config
+
     def apply(patches, offsets):
-        model = nnx.merge(graphdef, state)
-        return window_maps(model(patches, offsets, train=False), offsets, model.config)
+        return nnx.merge(graphdef, state)(patches, offsets, train=False)
 
     keys = jax.random.split(key, images.shape[0])
-    return jax.vmap(lambda w, k: window_heatmaps(apply, k, w, n_patches, patch_size, mode))(
-        images, keys)
+    return jax.vmap(lambda w, k: window_heatmaps(apply, k, w, n_patches, patch_size, mode,
+                                                 config))(images, keys)
 
 
 def merged_heatmaps(graphdef, state, images, n_patches: int, patch_size: int,
                     mode: str = "grid", chunk: int = 8, seed: int = 0):
     """Merged heatmaps (W,S,S,8) of windows (W,S,S,3) by the stage-1 network (graphdef,
     state) = nnx.split(hourglass), `chunk` windows per call (one compiled shape: the last
-    chunk is padded; memory chunk x n_patches x S x S x 8 floats). Random mode draws chunk
-    i's patches from fold_in(PRNGKey(seed), i)."""
+    chunk is padded; memory about chunk x n_patches x S' x S x 8 floats, S' the net's
+    output side: the fused merge's intermediate). Random mode draws chunk i's patches from
+    fold_in(PRNGKey(seed), i)."""
     parts = []
     chunk = max(1, min(chunk, len(images)))  # one window alone is not padded to a chunk
     for i in range(0, len(images), chunk):
