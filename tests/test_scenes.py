@@ -15,7 +15,7 @@ import pytest
 
 from hmapjax import bop, cli
 from hmapjax.synth import scenes
-from hmapjax.synth.presets import PRESETS, SynthError
+from hmapjax.synth.presets import PBR_SCENE_ID, PRESETS, SynthError
 
 
 @pytest.fixture(scope="module")
@@ -223,6 +223,41 @@ def test_split_frames_are_set_per_split(tmp_path):
     one = dataclasses.replace(PRESETS["lm-tiny"], n_objects=1)
     assert scenes.synthesize(tmp_path / "a", one, frames=1, progress=False)
     assert scenes.synthesize(tmp_path / "a", with_frames(one, 1), progress=False)
+    assert "pbr_frames" not in json.loads((tmp_path / "a" / scenes.MANIFEST).read_text())[
+        "preset"]  # a dataset without train_pbr keeps its old manifest
+    with pytest.raises(SynthError, match="pbr-frames"):
+        with_frames("lm", pbr=-1)
+
+
+def test_train_pbr_comes_last_in_the_plan():
+    from hmapjax.synth.presets import with_frames
+
+    # a scene's seeds include its index in the plan: train_pbr appended last leaves every
+    # other split's frames as they were (the slow test below compares the bytes)
+    p = PRESETS["lmo-tiny"]
+    plain = scenes._scene_plan(p, [1, 2, 3])
+    plan = scenes._scene_plan(with_frames(p, pbr=4), [1, 2, 3])
+    assert plan[:-1] == plain and plan[-1] == ("train_pbr", PBR_SCENE_ID, None, 4)
+
+
+@pytest.mark.slow
+def test_train_pbr_annotates_every_object_and_leaves_the_other_splits_as_they_were(tmp_path):
+    from hmapjax.synth.presets import with_frames
+
+    two = with_frames(dataclasses.replace(PRESETS["lmo-tiny"], n_objects=2), 1)
+    a = scenes.synthesize(tmp_path / "a", two, progress=False)
+    b = scenes.synthesize(tmp_path / "b", with_frames(two, pbr=2), progress=False)
+    assert bop.list_scenes(b / "train_pbr") == [PBR_SCENE_ID]
+    pbr = bop.load_split(b, "train_pbr")[0]
+    assert len(pbr.images) == 2
+    for im in pbr.images.values():  # every object placed and annotated, unlike train's
+        assert sorted(g.obj_id for g in im.gts) == [1, 2]
+    train = [im for sc in bop.load_split(b, "train") for im in sc.images.values()]
+    assert all(len(im.gts) == 1 for im in train)
+    ha, hb = _hashes(a), _hashes(b)
+    same = [k for k in ha if k.split("/")[0] in ("train", "val", "test")]
+    assert same and all(ha[k] == hb[k] for k in same)
+    assert not any(k.startswith("train_pbr") for k in ha)
 
 
 def _hashes(folder):

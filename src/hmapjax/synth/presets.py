@@ -22,7 +22,11 @@ class Preset:
     LineMOD's range is about 650-1150 mm; elevation: of the camera above the table
     (LineMOD's views are from 15 to 85 degrees); roll: max in-plane rotation; distractors:
     (min, max) unannotated objects per LM-like frame; spread: std of the look-at point
-    around the target (mm), so targets are not always centred.
+    around the target (mm), so targets are not always centred; pbr_frames: frames of the
+    `train_pbr` split (BOP's name for its synthetic training images of every object), 0
+    for none: LM-O-like frames, every object placed and annotated, a scene of its own.
+    The search's detector trains on it: an LM-like train frame leaves its distractors
+    unannotated, so a detector of every object would learn them as background.
     """
 
     name: str
@@ -36,6 +40,7 @@ class Preset:
     distractors: tuple[int, int] = (2, 4)
     spread: float = 40.0
     val_frames: int | None = None
+    pbr_frames: int = 0
 
     @property
     def n_val(self) -> int:
@@ -57,6 +62,7 @@ PRESETS = {
                        val_frames=2),
 }
 LMO_SCENE_ID = 2  # Occluded LineMOD is LineMOD's scene 2 (the benchvise sequence)
+PBR_SCENE_ID = 0  # train_pbr's one scene (LM-like scenes are numbered by obj_id, from 1)
 
 
 class SynthError(ValueError):
@@ -70,9 +76,11 @@ def get_preset(name: str) -> Preset:
 
 
 def with_frames(preset: str | Preset, frames: int | None = None, *, train: int | None = None,
-                val: int | None = None, test: int | None = None) -> Preset:
+                val: int | None = None, test: int | None = None,
+                pbr: int | None = None) -> Preset:
     """The preset with its frames per scene replaced: `frames` for every split, then each
-    split's own count where given (None: keep)."""
+    split's own count where given (None: keep); `pbr` (train_pbr's frames, >= 0) only where
+    given."""
     p = get_preset(preset) if isinstance(preset, str) else preset
     counts = {"train_frames": train, "val_frames": val, "test_frames": test}
     for key in counts:
@@ -81,4 +89,8 @@ def with_frames(preset: str | Preset, frames: int | None = None, *, train: int |
     for key, n in counts.items():
         if n is not None and n < 1:
             raise SynthError(f"--{key.replace('_', '-')} must be >= 1, got {n}")
+    if pbr is not None:
+        if pbr < 0:
+            raise SynthError(f"--pbr-frames must be >= 0, got {pbr}")
+        counts["pbr_frames"] = pbr
     return replace(p, **{k: v for k, v in counts.items() if v is not None})

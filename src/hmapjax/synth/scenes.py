@@ -53,7 +53,14 @@ from hmapjax.bop.write import (
     write_test_targets,
 )
 from hmapjax.synth.backgrounds import background
-from hmapjax.synth.presets import LINEMOD_K, LMO_SCENE_ID, Preset, SynthError, with_frames
+from hmapjax.synth.presets import (
+    LINEMOD_K,
+    LMO_SCENE_ID,
+    PBR_SCENE_ID,
+    Preset,
+    SynthError,
+    with_frames,
+)
 from hmapjax.synth.render import prepare_mesh, render, stack_meshes
 
 MANIFEST = "hmapjax_synth.json"
@@ -252,6 +259,8 @@ def _scene_plan(preset: Preset, obj_ids: list[int]):
             plan += [(split, o, i, n) for i, o in enumerate(obj_ids)]
         else:
             plan.append((split, LMO_SCENE_ID, None, n))
+    if preset.pbr_frames:  # last, for the same reason
+        plan.append(("train_pbr", PBR_SCENE_ID, None, preset.pbr_frames))
     return plan
 
 
@@ -360,6 +369,18 @@ def _check_out_dir(out: Path, manifest: dict, overwrite: bool) -> set[str]:
     return owned
 
 
+def manifest_of(preset: Preset, seed: int, models_dir=None) -> dict:
+    """The MANIFEST synthesize writes for these arguments, as it reads back (tuples become
+    lists); without train_pbr frames, without that key: the manifest such a dataset always
+    had, so older folders still resume."""
+    args = asdict(preset)
+    if not preset.pbr_frames:
+        del args["pbr_frames"]
+    return json.loads(json.dumps({
+        "preset": args, "seed": int(seed),
+        "models": None if models_dir is None else str(Path(models_dir).resolve())}))
+
+
 def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = None,
                models_dir=None, overwrite: bool = False, progress: bool = True) -> Path:
     """Write a complete BOP dataset to `out` and return its path.
@@ -384,9 +405,7 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
         models = bop.load_models(models_dir)
     else:
         models = procedural_models()
-    manifest = json.loads(json.dumps({  # as it reads back: tuples become lists
-        "preset": asdict(p), "seed": int(seed),
-        "models": None if models_dir is None else str(models_dir.resolve())}))
+    manifest = manifest_of(p, seed, models_dir)
     ids = sorted(models)[: p.n_objects] if p.n_objects else sorted(models)
     if len(ids) < 1:
         raise SynthError(f"{models_dir}: no models")
