@@ -21,7 +21,11 @@
    pools);
 6. the reference runs shipped in zoo/lmo-tiny (experiments/zoo.py: every object, trained
    longer on the same lmo-tiny train split) on the same test windows, DeepHMap against
-   DeepHMap++ per object (experiments/table_pipeline.py's table), beside the demo's own.
+   DeepHMap++ per object (experiments/table_pipeline.py's table), beside the demo's own;
+7. detection mode: the same zoo run and test instances with the windows its search finds
+   (pipeline/search.py: the zoo's detector) instead of the GT boxes, both modes' accuracies
+   of DeepHMap and DeepHMap++ side by side with the search's recall and time per frame
+   (experiments/detection.py's table, its absent frames clutter alone).
 
 Finished stages are reused (a stage whose last checkpoint exists is not retrained; a
 killed one resumes). --quick runs each stage's `test` config (a few steps) on a few
@@ -136,17 +140,17 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     if dataset is None:
         data = out / "lmo-tiny"
         preset = demo_preset(quick)
-        log(f"[1/6] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
+        log(f"[1/7] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
             f"{preset.test_frames} test frames per scene) -> {data}")
         synthesize(data, preset, seed=0)
     else:
         data = Path(dataset)
-        log(f"[1/6] dataset {data}")
+        log(f"[1/7] dataset {data}")
     times["data"] = time.perf_counter() - t_all
     box = [f"--config.corrnet.obj_id={OBJ_ID}", f"--config.corrnet.dataset={data}"]
 
     s1 = out / "stage1" / f"obj_{OBJ_ID:06d}"
-    log(f"[2/6] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
+    log(f"[2/7] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
     t = time.perf_counter()
     _train("heatmap.py:test" if quick else "heatmap.py:demo",
            [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
@@ -159,7 +163,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
            s1, log, quick)
     times["stage 1"] = time.perf_counter() - t
 
-    log("[3/6] stage 2 (projection grouping) on stage 1's merged heatmaps")
+    log("[3/7] stage 2 (projection grouping) on stage 1's merged heatmaps")
     t = time.perf_counter()
     step = runs.latest_step(s1)
     caches = {"train": out / "grouping_cache", "val": out / "grouping_cache_val"}
@@ -177,7 +181,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
             "--config.grouping.heatmap_size=128"], out / "grouping", log, quick)
     times["stage 2"] = time.perf_counter() - t
 
-    log("[4/6] stage 3 (CorrNet, with and without correlation constraints)")
+    log("[4/7] stage 3 (CorrNet, with and without correlation constraints)")
     t = time.perf_counter()
     cn = box if quick else box + CORRNET_DEMO
     obj = f"obj_{OBJ_ID:06d}"
@@ -188,7 +192,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
            out / "corrnet_nocc" / obj, log, quick)
 
     times["stage 3"] = time.perf_counter() - t
-    log("[5/6] evaluation on the test split (oracle windows)")
+    log("[5/7] evaluation on the test split (oracle windows)")
     t = time.perf_counter()
     with warnings.catch_warnings():  # the other objects: the demo trains object 2 only
         warnings.filterwarnings("ignore", ".*have no stage-1 model")
@@ -207,12 +211,16 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     log("Each stage on its own held-out data (synthetic):\n" + stages)
     times["evaluation"] = time.perf_counter() - t
     if not quick:  # --quick: the tests' few frames; tests/test_zoo.py checks this step
-        log("[6/6] the reference runs of zoo/ on the same test windows")
+        log("[6/7] the reference runs of zoo/ on the same test windows")
         t = time.perf_counter()
         summary["zoo"] = zoo_table(data, out / "eval" / "zoo", log)
         times["zoo"] = time.perf_counter() - t
+        log("[7/7] detection mode: the zoo's search instead of the GT boxes, same instances")
+        t = time.perf_counter()
+        summary["detection"] = detection_table(data, out / "eval" / "zoo", log)
+        times["detection"] = time.perf_counter() - t
     else:
-        log("[6/6] the reference runs of zoo/: skipped (--quick)")
+        log("[6/7] and [7/7] the reference runs of zoo/: skipped (--quick)")
     times["total"] = time.perf_counter() - t_all
     log("Time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
     log(f"All of it (synthetic data, not LineMOD) in {dest}/")
@@ -243,6 +251,20 @@ def zoo_table(data: Path, out: Path, log=print, run_dir=None) -> str:
     title = zoo_title(run_dir, data)
     log(title)
     return table_pipeline.run(run_dir, data, out=out, log=log, title=title, name="zoo")
+
+
+def detection_table(data: Path, out: Path, log=print, run_dir=None) -> Path:
+    """experiments/detection.py's table of the zoo run (default zoo/lmo-tiny) on data's
+    test split in both window modes (absent frames: clutter alone, the demo makes no
+    lm-tiny; a few timing frames), written to out/detection.md."""
+    sys.path.insert(0, str(REPO / "experiments"))
+    import detection
+
+    from hmapjax import zoo
+
+    run_dir = Path(run_dir or zoo.ROOT / "lmo-tiny")
+    return detection.run(run_dir, "test", data=data, other=False, out=out, time_frames=4,
+                         log=log)
 
 
 def main(argv=None):

@@ -71,7 +71,7 @@ args: tiny | fast | demo | demo-s5 | paper | paper-fast | test (a few steps, for
 
 import ml_collections
 
-from hmapjax.train.config import choose_arg, default_config
+from hmapjax.train.config import choose_arg, default_config, warmup_cosine
 from hmapjax.train.heatmap_task import heatmap_defaults
 
 ARGS = ("tiny", "fast", "demo", "demo-s5", "paper", "paper-fast", "test")
@@ -83,10 +83,7 @@ def get_config(arg=None):
     c.task = "heatmap"
     c.heatmap = heatmap_defaults()
     c.batch_size = 64
-    c.optimizer.learning_rate = 1e-3
-    c.optimizer.schedule = "warmup_cosine"
-    c.optimizer.warmup_steps = 100
-    c.optimizer.final_lr_fraction = 0.05
+    warmup_cosine(c, 1e-3, 100, 0.05)
     c.optimizer.clip_norm = 0.0  # Adam is scale-free; NaN steps are skipped by the loop
     c.best_metric = "val/max_pnp_proj2d_5px"
     c.best_mode = "max"

@@ -1,14 +1,16 @@
 """The reference runs shipped in zoo/: every stage of every object of lm-tiny and lmo-tiny,
 trained well past `make demo`'s budget, then exported as parameters only.
 
-    python experiments/zoo.py train [--part stage1|corrnet|all]   # resumable, in the background
+    python experiments/zoo.py train [--part stage1|corrnet|detector|all]   # resumable
     python experiments/zoo.py export                              # -> zoo/lmo-tiny (+ manifest)
+    python experiments/zoo.py export --part detector              # add the detector alone
     python experiments/zoo.py report                              # -> docs/zoo_runs.md
 
 What is trained (in WORK, default runs/zoo-work; every stage resumes where a kill left it):
 - data: the demo's lmo-tiny (experiments/demo.py:demo_preset, seed 0: the same bytes as
-  `make demo`'s, so its test split is the demo's) and an lm-tiny with 120 test and 30 val
-  frames per scene (seed 0), for the LM tables;
+  `make demo`'s, so its test split is the demo's) with a train_pbr split of PBR_FRAMES
+  frames added (appended last, so the other splits' bytes are unchanged), and an lm-tiny
+  with 120 test and 30 val frames per scene (seed 0), for the LM tables;
 - stage 1 of objects 1-5 (lmo-tiny's five; lm-tiny's three are objects 1-3 of the same
   procedural library, the same meshes), each on lmo-tiny's train split with the `fast` CPU
   recipe (experiments/heatmap.py:fast, FAST_STEPS = 5000 steps: twice the demo's 2400),
@@ -19,7 +21,9 @@ What is trained (in WORK, default runs/zoo-work; every stage resumes where a kil
   train caches (their oracle windows and crop pools), scored on their val caches:
   PG_STEPS steps;
 - CorrNet and CorrNet w/o CC (experiments/corrnet.py:cc-small / nocc-small) per object box,
-  CORRNET_STEPS steps each.
+  CORRNET_STEPS steps each;
+- the search's detector (experiments/detector.py:fast) of all five objects on lmo-tiny's
+  train frames with rendered sprites pasted in, scored on its val frames.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -40,6 +45,9 @@ LM_OBJ_IDS = (1, 2, 3)
 LM_FRAMES = {"train": 1, "val": 30, "test": 120}
 """lm-tiny's frames per scene for the LM tables: one test window per frame, 120 per object
 (one window < 1 point); its train split is not used (stage 1 trains on lmo-tiny)."""
+PBR_FRAMES = 200
+"""train_pbr frames of the zoo's lmo-tiny, the detector's training frames (every object
+annotated, ~1.2 s each to render on 2 cores: ~4 min)."""
 PG_STEPS = 2000
 """2.5x the demo's 800 (PG-2-512+D at ~20 steps/s on the 2 cores: ~2 min). Chosen on the
 merged val caches of the five objects (1977 channels; FPS per 100 channels, max 40.5):
@@ -66,7 +74,8 @@ def dataset(work: Path, name: str, log=print) -> Path:
     from hmapjax.synth.presets import with_frames
     from hmapjax.synth.scenes import synthesize
 
-    preset = demo_preset() if name == "lmo-tiny" else with_frames("lm-tiny", **LM_FRAMES)
+    preset = with_frames(demo_preset(), pbr=PBR_FRAMES) if name == "lmo-tiny" \
+        else with_frames("lm-tiny", **LM_FRAMES)
     log(f"data: {name} -> {work / name}")
     return synthesize(work / name, preset, seed=0)
 
@@ -138,6 +147,13 @@ def train_corrnets(work: Path, data: Path, log=print):
                    _train, spec, box, wd, log)
 
 
+def train_detector(work: Path, data: Path, log=print):
+    over = [f"--config.detector.dataset={data}",
+            f"--config.detector.obj_ids={tuple(OBJ_IDS)}"]
+    _timed(work / "times", "detector", _train, "detector.py:fast", over,
+           work / "run" / "detector", log)
+
+
 def _git_commit() -> str:
     import subprocess
 
@@ -158,6 +174,27 @@ def _val_rows(run_dir, data: Path) -> dict:
             for r in report.table_rows(ev)}
 
 
+def _train_s(work: Path, rel: str, wd) -> dict:
+    t = work / "times" / f"{rel.replace('/', '__')}.json"
+    return {"train_s": json.loads(t.read_text())["s"] if t.is_file() else None}
+
+
+DATA = {"preset": "lmo-tiny", "seed": 0, "frames": DEMO_FRAMES, "pbr_frames": PBR_FRAMES,
+        "note": "synthetic (hmapjax synth), not LineMOD"}
+
+
+def export_detector(work: Path, dest: Path, log=print) -> Path:
+    """WORK/run/detector added to the zoo run dest (zoo.add_stage: the other stages and
+    their verify numbers as they are), its entry with the commit that trained it."""
+    from hmapjax import zoo
+
+    def extra(rel, wd):
+        return {**_train_s(work, rel, wd), "commit": _git_commit()}
+
+    return zoo.add_stage(dest, work / "run" / "detector", "detector", extra, log,
+                         relative_to=REPO, info={"data": DATA})
+
+
 def export(work: Path, dest: Path, log=print) -> Path:
     """Every stage of WORK/run as parameters only (float16) in dest, the validation
     numbers of the float32 run and of the float16 export on lmo-tiny's val split (the
@@ -165,13 +202,8 @@ def export(work: Path, dest: Path, log=print) -> Path:
     from hmapjax import zoo
 
     src = work / "run"
-
-    def train_s(rel, wd):
-        t = work / "times" / f"{rel.replace('/', '__')}.json"
-        return {"train_s": json.loads(t.read_text())["s"] if t.is_file() else None}
-
     data = work / "lmo-tiny"
-    stages = zoo.export_stages(src, dest, train_s, log,
+    stages = zoo.export_stages(src, dest, partial(_train_s, work), log,
                                models_info=data / "models" / "models_info.json",
                                relative_to=REPO)
     log("validation numbers: the float32 run, then the float16 export (lmo-tiny val)")
@@ -182,8 +214,7 @@ def export(work: Path, dest: Path, log=print) -> Path:
         "name": dest.name, "objects": list(OBJ_IDS), "lm_tiny_objects": list(LM_OBJ_IDS),
         "command": "python experiments/zoo.py train && python experiments/zoo.py export",
         "commit": _git_commit(), "hardware": HARDWARE, "dtype": "float16",
-        "data": {"preset": "lmo-tiny", "seed": 0, "frames": DEMO_FRAMES,
-                 "note": "synthetic (hmapjax synth), not LineMOD"},
+        "data": DATA,
         "stages": stages, "val": val}, VERIFY, work / "verify-data")
 
 
@@ -202,7 +233,9 @@ def report(run_dir: Path, dest: Path) -> str:
             "corrnet": [("cc/corrnet_proj2d_5px", "2D 5 px on CC pools {:.1%}"),
                         ("cc/ransac_proj2d_5px", "RANSAC {:.1%}"),
                         ("nocc/corrnet_proj2d_5px", "on free pools {:.1%}"),
-                        ("nocc/ransac_proj2d_5px", "RANSAC {:.1%}")]}
+                        ("nocc/ransac_proj2d_5px", "RANSAC {:.1%}")],
+            "detector": [("recall", "val recall (IoU >= 0.5) {:.1%}"),
+                         ("median_iou", "median IoU {:.2f}")]}
     lines = [f"# zoo/{m['name']}: the reference runs (generated)", "",
              "```bash", "python experiments/zoo.py report   # this file, from the manifest",
              "```", "",
@@ -239,19 +272,21 @@ def report(run_dir: Path, dest: Path) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("cmd", choices=("train", "export", "report"))
-    ap.add_argument("--part", choices=("stage1", "corrnet", "all"), default="all")
+    ap.add_argument("--part", choices=("stage1", "corrnet", "detector", "all"), default="all")
     ap.add_argument("--work", type=Path, default=WORK)
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     from hmapjax.zoo import ROOT
 
     if args.cmd == "export":
-        print(f"wrote {export(args.work, ROOT / NAME)}")
+        fn = export_detector if args.part == "detector" else export
+        print(f"wrote {fn(args.work, ROOT / NAME)}")
         return 0
     if args.cmd == "report":
         print(report(ROOT / NAME, REPO / "docs" / "zoo_runs.md"))
         return 0
-    lmo = dataset(args.work, "lmo-tiny") if args.part != "corrnet" else args.work / "lmo-tiny"
+    lmo = dataset(args.work, "lmo-tiny") if args.part in ("stage1", "all") \
+        else args.work / "lmo-tiny"
     if args.part in ("stage1", "all"):
         train_stage1(args.work, lmo)
         train_grouping(args.work, lmo)
@@ -260,6 +295,8 @@ def main(argv=None):
             raise SystemExit(f"{lmo}/models is missing: run --part stage1 (or all) first")
         dataset(args.work, "lm-tiny")
         train_corrnets(args.work, lmo)
+    if args.part in ("detector", "all"):
+        train_detector(args.work, lmo)
     return 0
 
 

@@ -461,6 +461,16 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
                          "--no-timings", "--quiet"]) == 0
     assert len(list((tmp_path / "runs" / "eval" / "quick").glob("*-val/results.csv"))) == 1
     assert zoo.check_hashes(dest) == []
+    # one stage added (replaced) alone: its entry and the hashes rewritten, the rest kept
+    before = zoo.read_manifest(dest)
+    zoo.add_stage(dest, out / "grouping", "grouping", lambda rel, wd: {"train_s": 1.5},
+                  log=lambda *a: None, relative_to=out, info={"note": "added"})
+    after = zoo.read_manifest(dest)
+    assert zoo.check_hashes(dest) == [] and after["note"] == "added"
+    assert after["stages"]["grouping"]["train_s"] == 1.5
+    assert after["verify"] == before["verify"] and sorted(after["stages"]) == sorted(stages)
+    assert {k: v for k, v in after["files"].items() if not k.startswith("grouping/")} == {
+        k: v for k, v in before["files"].items() if not k.startswith("grouping/")}
 
     params = dest / "stage1" / "obj_000002" / runs.PARAMS
     good = params.read_bytes()
@@ -471,6 +481,8 @@ def test_an_exported_run_reads_like_its_source_and_refuses_damaged_files(demo_ru
                                       "manifest's)"]
     assert cli.main(["zoo", "verify", str(dest)]) == 1
     assert f"{params}: damaged" in capsys.readouterr().out
+    with pytest.raises(zoo.ZooError, match=r"nothing added.*params\.npz: damaged"):
+        zoo.add_stage(dest, out / "grouping", "grouping", log=lambda *a: None)
     params.write_bytes(good)
     info = dest / "models_info.json"  # shipped with the run: from_run reads it, checked
     def boxes(mi):

@@ -49,7 +49,7 @@ def _cmd_synth(args):
     from hmapjax.synth.scenes import synthesize
 
     preset = with_frames(args.preset, args.frames, train=args.train_frames,
-                         val=args.val_frames, test=args.test_frames)
+                         val=args.val_frames, test=args.test_frames, pbr=args.pbr_frames)
     out = synthesize(args.out, preset, seed=args.seed, models_dir=args.models,
                      overwrite=args.overwrite)
     print(f"wrote {out}")
@@ -118,16 +118,20 @@ def _cmd_eval(args):
               f"{', '.join(methods_for(k for k in found if k != 'stage1'))}", file=sys.stderr)
     ev = harness.evaluate(args.run, args.dataset, args.split, methods=args.methods,
                           max_windows=args.max_windows, progress=not args.quiet,
-                          timings=not args.no_timings)
+                          timings=not args.no_timings, windows=args.windows)
     timings = ev.timings_ms
     run = Path(args.run)
     # a shipped run (zoo/, its files hashed) is not written into: runs/eval/<name>/ instead
     shipped = (run / MANIFEST).is_file()
     base = Path("runs") / "eval" / run.resolve().name if shipped else run / "eval"
-    out = Path(args.out) if args.out else base / report.bop_name(ev)
+    name = report.bop_name(ev) + ("-search" if ev.windows == "search" else "")
+    out = Path(args.out) if args.out else base / name
     summary = report.write_results(ev, out, timings)
+    print(f"{report.windows_label(ev)}:")
     print(report.markdown_table(summary["rows"], ev))
     print(summary["verdict"])
+    for line in report.search_lines(ev):
+        print(line)
     if timings:
         print(report.runtime_table(timings, ev.device))
     print(f"wrote {out}/ (results.md, results.csv, BOP CSVs, curves.png, overlays.png"
@@ -218,6 +222,9 @@ def build_parser():
     for split in ("train", "val", "test"):
         p.add_argument(f"--{split}-frames", type=int, default=None,
                        help=f"frames per {split} scene (over --frames and the preset)")
+    p.add_argument("--pbr-frames", type=int, default=None,
+                   help="frames of a train_pbr split (every object annotated; what the "
+                   "search's detector trains on; default: the preset's, none)")
     p.add_argument("--models", default=None,
                    help="a BOP models/ folder to use instead of the procedural objects")
     p.add_argument("--overwrite", action="store_true",
@@ -259,9 +266,13 @@ def build_parser():
                                                 "corrnet/, corrnet_nocc/ train workdirs")
     p.add_argument("--methods", nargs="+", default=None,
                    help="methods to run (default: every one the run can do)")
-    p.add_argument("--out", default=None, help="output folder (default RUN/eval/DATASET-SPLIT; "
-                   "a zoo run: runs/eval/NAME/DATASET-SPLIT)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default RUN/eval/DATASET-SPLIT[-search]; "
+                        "a zoo run: runs/eval/NAME/DATASET-SPLIT[-search])")
     p.add_argument("--max-windows", type=int, default=None, help="windows per object, at most")
+    p.add_argument("--windows", choices=("oracle", "search"), default="oracle",
+                   help="oracle: cut around the GT boxes (default); search: detection mode, "
+                        "around the boxes the run's search finds (no GT boxes)")
     p.add_argument("--no-timings", action="store_true", help="skip the runtime table")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(fn=_cmd_eval)

@@ -6,7 +6,7 @@
                                         and the sha256 of every file
     zoo/<name>/models_info.json         its objects' boxes, diameters, symmetries
     zoo/<name>/stage1/obj_XXXXXX/       config.json + params.npz (runs.export_params)
-    zoo/<name>/grouping/, corrnet/obj_XXXXXX/, corrnet_nocc/obj_XXXXXX/
+    zoo/<name>/grouping/, corrnet/obj_XXXXXX/, corrnet_nocc/obj_XXXXXX/, detector/
 
 A zoo run is a run folder like any other (`hmapjax eval --run zoo/<name>`, Estimator.from_run):
 runs.restore_params checks each file it reads against the manifest. `hmapjax zoo list`
@@ -65,25 +65,53 @@ def export_stages(src, dest, extra=None, log=print, models_info=None,
     src, dest = Path(src), Path(dest)
     found = runs.find_stages(src)
     stages = [*found["stage1"].values(), *([found["grouping"]] if "grouping" in found else []),
-              *found.get("corrnet", []), *found.get("corrnet_nocc", [])]
+              *found.get("corrnet", []), *found.get("corrnet_nocc", []),
+              *([found["detector"]] if "detector" in found else [])]
     if dest.exists():
         shutil.rmtree(dest)
     out = {}
     for wd in stages:
         rel = wd.relative_to(src).as_posix()
-        info = runs.export_params(wd, dest / rel)
-        cfg = runs.read_config(wd)
-        if relative_to is not None:
-            text = (dest / rel / runs.CONFIG).read_text()
-            runs.write_text(dest / rel / runs.CONFIG,
-                            text.replace(str(Path(relative_to).resolve()) + "/", ""))
-        out[rel] = {**info, "task": cfg["task"], "steps": cfg["steps"],
-                    "last_eval": runs.last_eval(wd), **(extra(rel, wd) if extra else {})}
-        log(f"  {rel}: step {info['step']}, {info['n_params']:,} parameters, "
-            f"{info['bytes'] / 1e6:.2f} MB")
+        out[rel] = _export_stage(wd, dest, rel, extra, log, relative_to)
     if models_info is not None:
         shutil.copy(models_info, dest / MODELS_INFO)
     return out
+
+
+def _export_stage(wd, dest, rel: str, extra, log, relative_to) -> dict:
+    """One stage's workdir wd as parameters only at dest/rel -> its manifest entry."""
+    info = runs.export_params(wd, dest / rel)
+    cfg = runs.read_config(wd)
+    if relative_to is not None:
+        text = (dest / rel / runs.CONFIG).read_text()
+        runs.write_text(dest / rel / runs.CONFIG,
+                        text.replace(str(Path(relative_to).resolve()) + "/", ""))
+    log(f"  {rel}: step {info['step']}, {info['n_params']:,} parameters, "
+        f"{info['bytes'] / 1e6:.2f} MB")
+    return {**info, "task": cfg["task"], "steps": cfg["steps"],
+            "last_eval": runs.last_eval(wd), **(extra(rel, wd) if extra else {})}
+
+
+def add_stage(run_dir, wd, rel: str, extra=None, log=print, relative_to=None,
+              info: dict | None = None) -> Path:
+    """Export one more stage (workdir wd) into the zoo run run_dir at rel (replacing one
+    there), add its manifest entry and `info`'s keys, and rewrite the manifest's hashes.
+    The other stages and the verify numbers (oracle windows: stages 1-3 only) stay as
+    they were."""
+    import shutil
+
+    run_dir = Path(run_dir)
+    m = read_manifest(run_dir)
+    bad = check_hashes(run_dir)
+    if bad:
+        raise ZooError(f"{run_dir}: not as its manifest says, nothing added: {bad[:3]}")
+    if (run_dir / rel).exists():
+        shutil.rmtree(run_dir / rel)
+    m["stages"][rel] = _export_stage(Path(wd), run_dir, rel, extra, log, relative_to)
+    m.update(info or {})
+    for key in ("format", "version", "files"):
+        m.pop(key)
+    return write_manifest(run_dir, m)
 
 
 def finish(dest, info: dict, verify_spec: dict, verify_data=None) -> Path:
@@ -187,15 +215,12 @@ def verify_dataset(spec: dict, where=None) -> Path:
     temporary folder when None). A folder that already holds that dataset (its synth
     manifest says the same preset and seed, every split written) is used as it is, not
     written to."""
-    from dataclasses import asdict
-
     from hmapjax.synth import scenes
     from hmapjax.synth.presets import with_frames
 
     out = Path(where) if where is not None else Path(tempfile.mkdtemp(prefix="zoo-verify-"))
     preset = with_frames(spec["preset"], **spec.get("frames", {}))
-    want = json.loads(json.dumps({"preset": asdict(preset), "seed": int(spec["seed"]),
-                                  "models": None}))
+    want = scenes.manifest_of(preset, int(spec["seed"]))
     try:
         made = json.loads((out / scenes.MANIFEST).read_text())
     except (OSError, ValueError):

@@ -20,9 +20,9 @@ one is skipped with a warning).
 
 Windows (sec. 3.1): a given box (e.g. the GT bbox_obj in oracle mode; every report must
 say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; without a
-box, `search_window` slides windows over the frame (the paper's 640 x 480 sliding-window
-mode) at the sizes the object would have at a few depths, and keeps the one whose merged
-heatmaps have the strongest per-channel peaks.
+box, `search` finds one (pipeline/search.py, detection mode): the run's detector when it
+has one (a `detector/` workdir of task detector), else stage 1's own coarse-to-fine
+sliding-window search; `search_window` is its best box and score.
 """
 
 from __future__ import annotations
@@ -38,22 +38,17 @@ import numpy as np
 from hmapjax import bop, runs
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.pipeline import backend as be
-from hmapjax.pipeline import hypotheses
+from hmapjax.pipeline import hypotheses, search
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import REFERENCE_SIZE, describe
 
 STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
-               "corrnet_nocc": "corrnet"}
+               "corrnet_nocc": "corrnet", "detector": "detector"}
 BOX_TOL_MM = 0.01
 """A CorrNet serves an object when its box's mins and sizes equal the object's within this
 (mm): the values are copied from models_info.json, so they agree to rounding."""
 MODELS_INFO = "models_info.json"
 """A run folder's own copy of its objects' models_info (zoo runs ship one)."""
-SEARCH_DEPTHS_MM = (600.0, 850.0, 1150.0)
-"""Sliding-window search: object depths whose window sizes are tried (LineMOD's range)."""
-SEARCH_PATCHES = 16
-"""Patches per candidate window in the search (a 4 x 4 grid): enough to see peaks form,
-a quarter of the final merge's cost."""
 
 
 @dataclass
@@ -83,6 +78,9 @@ class Estimator:
     config: be.BackendConfig = field(default_factory=be.BackendConfig)
     sources: dict = field(default_factory=dict)  # stage -> "workdir @ step"
     boxes: dict = field(default_factory=dict)  # "corrnet" / "corrnet_nocc" -> [(wd, box)]
+    detector: be.Net | None = None  # the search's detector (pipeline/search.py)
+    detector_channels: dict = field(default_factory=dict)  # obj_id -> its output channel
+    search_config: search.SearchConfig = field(default_factory=search.SearchConfig)
 
     def scales(self, obj_id: int) -> str:
         """The effective pixel scales of obj_id's stages (scales.describe), for reports."""
@@ -92,11 +90,13 @@ class Estimator:
     # -- loading ----------------------------------------------------------------------------
     @classmethod
     def from_workdirs(cls, stage1, grouping=None, corrnet=None, corrnet_nocc=None,
-                      models_info=None, config: be.BackendConfig | None = None) -> Estimator:
+                      models_info=None, config: be.BackendConfig | None = None,
+                      detector=None) -> Estimator:
         """Restore the stages from their train workdirs. stage1: {obj_id: workdir}, or one
         workdir (its config's heatmap.obj_id); corrnet / corrnet_nocc: a workdir or a list
-        of them (one per object box). models_info: {obj_id: ModelInfo} of the data to run
-        on (default: the models of each stage-1 run's own dataset)."""
+        of them (one per object box); detector: the search's detector workdir.
+        models_info: {obj_id: ModelInfo} of the data to run on (default: the models of each
+        stage-1 run's own dataset)."""
         if not isinstance(stage1, dict):
             cfg = runs.read_config(stage1)
             stage1 = {int(cfg["heatmap"]["obj_id"]): stage1}
@@ -140,8 +140,14 @@ class Estimator:
                     per_obj[name].setdefault(o, net)
                 sources[f"{name}/obj_{obj:06d}" if obj else name] = (
                     f"{wd} @ step {step}, objects {served or 'none'}")
+        det, channels = None, {}
+        if detector is not None:
+            model, step, cfg = runs.restore_params(detector, task="detector")
+            det = be.Net.of(model, model.config)
+            channels = {int(o): i for i, o in enumerate(cfg["detector"]["obj_ids"])}
+            sources["detector"] = f"{detector} @ step {step}, objects {sorted(channels)}"
         return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
-                   _pool_config(config, pools), sources, boxes)
+                   _pool_config(config, pools), sources, boxes, det, channels)
 
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
@@ -160,7 +166,8 @@ class Estimator:
                 f"{run_dir}: no stage-1 run (a stage1/obj_XXXXXX/ train workdir of task "
                 f"'heatmap'); nothing can run without one")
         return cls.from_workdirs(found["stage1"], found.get("grouping"), found.get("corrnet"),
-                                 found.get("corrnet_nocc"), models_info, config)
+                                 found.get("corrnet_nocc"), models_info, config,
+                                 found.get("detector"))
 
     # -- what can run -----------------------------------------------------------------------
     def _has(self, name: str, obj_id: int) -> bool:
@@ -216,33 +223,31 @@ class Estimator:
                              n_patches or s1.n_patches, s1.net.config.patch_size, s1.mode)
         return to_backend_size(hm, A)
 
-    def search_boxes(self, shape, K, obj_id: int, depths=SEARCH_DEPTHS_MM) -> list:
-        """The search's candidate bboxes (xywh) in a frame of `shape` (H, W): side
-        f * diameter / z for each depth z (the object's size there), stride a third of the
-        side, over the whole frame."""
-        H, W = shape
-        info = self.models_info[obj_id]
-        diameter = info.diameter or float(np.linalg.norm(info.sizes))
-        f = float(np.sqrt(K[0][0] * K[1][1]))
-        boxes = []
-        for z in depths:
-            side = f * diameter / z  # the bbox; windows() scales it by DEFAULT_SCALE
-            step = max(side / 3.0, 4.0)
-            for y in np.arange(0.0, max(H - side, 0.0) + 1.0, step):
-                for x in np.arange(0.0, max(W - side, 0.0) + 1.0, step):
-                    boxes.append((x, y, side, side))
-        return boxes
+    def search(self, image, K, obj_id: int) -> search.Detections:
+        """Detection mode (pipeline/search.py): obj_id's candidate boxes in a frame, best
+        first: by the run's detector when it detects obj_id, else by stage 1 alone."""
+        return self.search_objects(image, K, [obj_id])[obj_id]
 
-    def search_window(self, image, K, obj_id: int, depths=SEARCH_DEPTHS_MM):
-        """The sliding-window search: (bbox xywh, score). The candidates of search_boxes,
-        each merged from SEARCH_PATCHES patches; the score is the sum over channels of the
-        merged maximum (every corner found)."""
-        boxes = self.search_boxes(np.asarray(image).shape[:2], K, obj_id, depths)
-        win, A = self.windows(image, K, obj_id, boxes)
-        hm, _ = self.heatmaps(obj_id, win, A, n_patches=SEARCH_PATCHES)
-        score = np.asarray(jnp.max(hm, axis=(1, 2)).sum(-1))
-        best = int(np.argmax(score))
-        return np.asarray(boxes[best]), float(score[best])
+    def search_objects(self, image, K, obj_ids) -> dict:
+        """{obj_id: Detections} of several objects of one frame: every object the detector
+        knows in one pass of it, the others by stage 1 alone, one object at a time."""
+        for o in obj_ids:
+            self._stage1(o)  # KeyError naming the object
+        img = _float_image(image)
+        det = [o for o in obj_ids if self.detector is not None and o in self.detector_channels]
+        out = search.detector_search(self.detector, img, det, self.detector_channels,
+                                     self.search_config) if det else {}
+        for o in obj_ids:
+            if o not in out:
+                info = self.models_info[o]
+                diameter = info.diameter or float(np.linalg.norm(info.sizes))
+                out[o] = search.stage1_search(self.stage1[o].net, img, K, diameter,
+                                              self.search_config)
+        return out
+
+    def search_window(self, image, K, obj_id: int):
+        """The search's best box (bbox xywh) and its score (search.present: is it there)."""
+        return self.search(image, K, obj_id).best()
 
     # -- the pipeline -----------------------------------------------------------------------
     def predict(self, image, K, obj_ids, boxes=None, methods=None, seed: int = 0) -> dict:
@@ -261,9 +266,17 @@ class Estimator:
         methods = list(methods or self.available_methods)
         out, times = {}, {}
         key = jax.random.PRNGKey(seed)
+        boxes = dict(boxes or {})
+        todo = [o for o in obj_ids if boxes.get(o) is None]
+        found = {}
+        if todo:  # every object without a box in one search of the frame
+            t0 = time.perf_counter()
+            found = {o: d.best() for o, d in self.search_objects(image, K, todo).items()}
+            times["search"] = 1e3 * (time.perf_counter() - t0)
         for obj_id in obj_ids:
-            box = boxes.get(obj_id) if boxes is not None else None
-            r = self.predict_frames([image], K, obj_id, [box], methods, key, times)
+            box = boxes.get(obj_id)
+            r = self.predict_frames([image], K, obj_id, [box], methods, key, times,
+                                    searched=[found.get(obj_id)])
             out[obj_id] = {m: {"R": r[m]["R"][0], "t": r[m]["t"][0],
                                "valid": bool(r[m]["valid"][0]), "score": float(r[m]["score"][0])}
                            for m in methods}
@@ -271,11 +284,12 @@ class Estimator:
         return out
 
     def predict_frames(self, images, K, obj_id: int, boxes, methods, key,
-                       times: dict | None = None) -> dict:
+                       times: dict | None = None, searched=None) -> dict:
         """One object in several frames of one camera, in one batch: boxes[i] the bbox
-        xywh of frame i (None: the sliding-window search there). -> {method: {R (F,3,3),
-        t (F,3), valid (F,), score (F,)}}; times (if given) gains each stage's ms, summed
-        over the frames."""
+        xywh of frame i (None: the search there, or searched[i], its (box, score) when the
+        caller has searched the frame already; valid is False where it calls the object
+        absent). -> {method: {R (F,3,3), t (F,3), valid (F,), score (F,)}}; times (if
+        given) gains each stage's ms ("search" too), summed over the frames."""
         times = {} if times is None else times
         K = np.asarray(K, np.float64)
         self._stage1(obj_id)  # KeyError naming the object first
@@ -284,10 +298,18 @@ class Estimator:
             self.nets(obj_id, m)  # a CorrNet of another box: an error
             be.check_method(m, self.methods_for_object(obj_id))
         t0 = time.perf_counter()
+        found, present = [], np.ones(len(boxes), bool)
+        searched = searched or [None] * len(boxes)
+        for i, (im, b, sr) in enumerate(zip(images, boxes, searched, strict=True)):
+            if b is None:  # detection mode: an object the search calls absent is not valid
+                b, score = sr if sr is not None else self.search_window(im, K, obj_id)
+                present[i] = search.present(score, self.search_config)
+            found.append(b)
+        if any(b is None and sr is None for b, sr in zip(boxes, searched, strict=True)):
+            times["search"] = times.get("search", 0.0) + 1e3 * (time.perf_counter() - t0)
+            t0 = time.perf_counter()
         wins, As = [], []
-        for image, box in zip(images, boxes, strict=True):
-            if box is None:
-                box, _ = self.search_window(image, K, obj_id)
+        for image, box in zip(images, found, strict=True):
             w, A = self.windows(image, K, obj_id, [np.asarray(box, np.float64)])
             wins.append(w)
             As.append(A)
@@ -299,7 +321,7 @@ class Estimator:
         r = be.run_methods(key, hm, A, Ks, corners, methods, config=self.config, times=times,
                            **self.nets(obj_id))
         return {m: {"R": np.asarray(r[m]["R"]), "t": np.asarray(r[m]["t"]),
-                    "valid": np.asarray(r[m]["ok"], bool),
+                    "valid": np.asarray(r[m]["ok"], bool) & present,
                     "score": np.asarray(r[m]["selection"]["score"]).mean(-1)}
                 for m in methods}
 

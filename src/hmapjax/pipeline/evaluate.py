@@ -40,12 +40,18 @@ class Windows:
     uv: np.ndarray
     visib: np.ndarray
     ids: list
+    boxes: np.ndarray | None = None  # (W,4) bbox xywh the windows were cut around
+    gt_boxes: np.ndarray | None = None  # (W,4) the GT bbox_obj
+    scores: np.ndarray | None = None  # (W,) the search's score (None: oracle windows)
 
 
 def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = WINDOW_SIZE,
-                   scale: float = DEFAULT_SCALE, min_visib: float = 0.1, max_windows=None):
+                   scale: float = DEFAULT_SCALE, min_visib: float = 0.1, max_windows=None,
+                   find=None):
     """Every instance of obj_id in the split at least min_visib visible (BOP19's targets),
-    cut as windows; uv are the corners of the GT pose, or for a symmetric object of its
+    cut as windows around its GT bbox_obj, or with `find` (detection mode) around the box
+    find(rgb (H,W,3) float in [0,1], K) -> (bbox xywh, score) returns (the Windows keep
+    both, and the GT boxes); uv are the corners of the GT pose, or for a symmetric object of its
     canonical equivalent (geometry/symmetry.py: the targets stage 1 learns), R and t the
     GT pose as annotated. Raises BOPFormatError naming the split when there is none, and naming
     the rgb file and both sizes for an image whose size is not camera.json's (without a
@@ -66,10 +72,12 @@ def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = WI
         rgb = bop.load_image(sdir, im.im_id, size=want, size_from=want_from)
         seen.setdefault(sdir, (rgb.shape[1], rgb.shape[0], bop.find_rgb(sdir, im.im_id).name))
         rgb = rgb[..., :3].astype(np.float32) / 255.0
-        w = crop_window(rgb, square_box(g.info.bbox_obj, scale), jnp.asarray(im.K, jnp.float32),
+        box, score = (np.asarray(g.info.bbox_obj, np.float64), np.nan) if find is None \
+            else find(rgb, im.K)
+        w = crop_window(rgb, square_box(box, scale), jnp.asarray(im.K, jnp.float32),
                         size=size)
         rows.append((w["image"], np.asarray(w["A"]), im.K, g.R, g.t, g.info.visib_fract,
-                     (int(sdir.name), im.im_id, gi)))
+                     (int(sdir.name), im.im_id, gi), box, g.info.bbox_obj, score))
     A = np.stack([r[1] for r in rows]).astype(np.float64)
     K, R, t = (np.stack([r[i] for r in rows]) for i in (2, 3, 4))
     R_c, t_c = R, t
@@ -81,7 +89,10 @@ def oracle_windows(dataset_dir, obj_id: int, split: str = "test", size: int = WI
     uv_img = np.stack([_project(corners, R_c[i], t_c[i], K[i]) for i in range(len(rows))])
     uv = uv_img @ A[:, :2, :2].transpose(0, 2, 1) + A[:, None, :2, 2]
     return Windows(jnp.stack([r[0] for r in rows]), A, K, R, t, uv,
-                   np.array([r[5] for r in rows]), [r[6] for r in rows])
+                   np.array([r[5] for r in rows]), [r[6] for r in rows],
+                   np.array([r[7] for r in rows], np.float64),
+                   np.array([r[8] for r in rows], np.float64),
+                   None if find is None else np.array([r[9] for r in rows], np.float64))
 
 
 def _project(xyz, R, t, K):

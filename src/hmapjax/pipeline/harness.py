@@ -9,6 +9,12 @@ in one back-end pass on the same heatmaps (pipeline.backend.run_methods: each gr
 selection and hypothesis pool once, shared by its methods' scorers), scored with
 ADD(-S) at 0.1 d, the 2-D projection metric at 5 px (sec. 4.1) and, for YCB-V-style data,
 the ADD-S AUC (VOCap, 0.1 m). pipeline/report.py writes the files.
+
+windows="search" is *detection mode*: each instance's window is cut around the box the
+run's search finds in its frame (Estimator.search: its detector, else stage 1 alone)
+instead of the GT box; an instance whose best score is under the absent threshold
+(search.present) counts as a failure for every method, and the report adds the search's
+recall (IoU >= 0.5 with the GT bbox_obj) and its time per frame.
 """
 
 from __future__ import annotations
@@ -26,10 +32,13 @@ from tqdm import tqdm
 from hmapjax import bop, metrics
 from hmapjax.models import grouping
 from hmapjax.pipeline import backend as be
+from hmapjax.pipeline import search
 from hmapjax.pipeline.estimator import Estimator, Stage1, check_image_camera
 from hmapjax.pipeline.evaluate import oracle_windows, pose_scores
 from hmapjax.pipeline.stage1 import BACKEND_SIZE
 
+WINDOW_MODES = ("oracle", "search")
+"""Where the windows come from: the GT boxes (oracle) or the sliding-window search."""
 AUC_MAX_M = 0.1
 """VOCap's threshold: ADD-S AUC over [0, 0.1 m] (YCB-Video, PoseCNN)."""
 
@@ -48,6 +57,7 @@ class ObjectResult:
     heatmaps: np.ndarray | None  # (W,128,128,8) kept only for the figures' windows
     A: np.ndarray
     stage1_ms: float  # per window, batched, after compilation
+    search: dict | None = None  # detection mode: boxes, gt_boxes, scores, iou, present, ms
     poses: dict = field(default_factory=dict)  # method -> {R, t, ok, proj2d_px, add_mm,
     #   adds_mm, selection uv, probs, ms}; ms: per window, batched, after compilation, the
     #   method's grouping (selection + pool) and its scorer: what it costs alone
@@ -68,6 +78,7 @@ class Evaluation:
     device: str
     timings_ms: list = field(default_factory=list)  # stage_timings' rows, the first window
     scales: dict = field(default_factory=dict)  # obj_id -> Estimator.scales line
+    windows: str = "oracle"  # WINDOW_MODES
 
 
 def check_dataset(root: Path, split: str) -> None:
@@ -119,18 +130,23 @@ def _check_image_sizes(root: Path, split: str) -> None:
 
 def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_windows=None,
              seed: int = 0, progress: bool = True, keep_heatmaps: int = 8,
-             timings: bool = True, paper_size: bool = True) -> Evaluation:
+             timings: bool = True, paper_size: bool = True, windows: str = "oracle",
+             estimator: Estimator | None = None) -> Evaluation:
     """Every method of `methods` (default: all the run can do) on every instance of the
-    split; see the module docstring. Methods the run cannot do raise ValueError naming the
-    missing stage. timings: also measure stage_timings on the first window (paper_size: with
-    the paper-size nets' rows, ~30 s more on 2 CPU cores)."""
+    split; see the module docstring (windows: WINDOW_MODES; estimator: one already loaded
+    from run_dir, to share its compiled programs between calls). Methods the run cannot
+    do raise ValueError naming the missing stage. timings: also measure stage_timings on
+    the first window (paper_size: with the paper-size nets' rows, ~30 s more on 2 CPU
+    cores)."""
     root = Path(dataset_dir)
     if max_windows is not None and max_windows < 1:
         raise ValueError(f"max_windows (--max-windows) must be at least 1, got {max_windows}")
+    if windows not in WINDOW_MODES:
+        raise ValueError(f"windows (--windows) must be one of {WINDOW_MODES}, got {windows!r}")
     check_dataset(root, split)
     _check_image_sizes(root, split)
     info = bop.load_models_info(root / "models" / "models_info.json")
-    est = Estimator.from_run(run_dir, models_info=info)
+    est = estimator or Estimator.from_run(run_dir, models_info=info)
     methods = list(methods or est.available_methods)
     for m in methods:
         be.check_method(m)
@@ -152,7 +168,15 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
     results, scales = {}, {}
     for obj_id in tqdm(todo, desc="eval objects", disable=not progress):
         s1 = est.stage1[obj_id]
-        win = oracle_windows(root, obj_id, split, size=s1.size, max_windows=max_windows)
+        find, search_ms = None, []
+        if windows == "search":
+            def find(rgb, K, obj_id=obj_id, search_ms=search_ms):
+                t0 = time.perf_counter()
+                out = est.search_window(rgb, K, obj_id)
+                search_ms.append(1e3 * (time.perf_counter() - t0))
+                return out
+        win = oracle_windows(root, obj_id, split, size=s1.size, max_windows=max_windows,
+                             find=find)
         W = len(win.ids)
         A_win = jnp.asarray(win.A, jnp.float32)
         jax.block_until_ready(est.heatmaps(obj_id, win.images[:8], A_win[:8]))  # compile
@@ -165,6 +189,12 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
         uv_gt = win.uv * f + (f - 1) / 2
         res = ObjectResult(obj_id, win.ids, win.visib, win.K, win.R, win.t, uv_gt,
                            np.asarray(hm[:keep_heatmaps]), A_np, s1_ms)
+        found = np.ones(W, bool)
+        if windows == "search":
+            found = np.array([search.present(x, est.search_config) for x in win.scores])
+            res.search = {"boxes": win.boxes, "gt_boxes": win.gt_boxes, "scores": win.scores,
+                          "present": found, "ms": search_ms,
+                          "iou": np.asarray(metrics.box_iou(win.boxes, win.gt_boxes))}
         corners = info[obj_id].corners
         model = models[obj_id]
         pts = jnp.asarray(model.vertices[:: max(1, len(model.vertices) // 2000)], jnp.float32)
@@ -175,7 +205,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                           times=ms)
         for m in methods:
             p = out[m]
-            R, t, ok = p["R"], p["t"], p["ok"]
+            R, t, ok = p["R"], p["t"], np.asarray(p["ok"], bool) & found
             s = pose_scores(R, t, ok, win, model)
             args = [jnp.asarray(a, jnp.float32) for a in (R, t, win.R, win.t)]
             adds = np.where(ok, np.asarray(metrics.adi(*args, pts)), np.inf)
@@ -193,7 +223,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                                      paper_size=paper_size)
     return Evaluation(root.name, str(root), split, str(run_dir), methods, results, models,
                       skipped, est.sources, "ycbv" in root.name.lower(), _device(),
-                      stage_ms if timings else [], scales)
+                      stage_ms if timings else [], scales, windows)
 
 
 def run_methods(est: Estimator, methods, obj_id: int, key, heatmaps, A, K, corners,

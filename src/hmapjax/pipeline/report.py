@@ -188,8 +188,8 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
                                           t=p["t"][i], time=(r.stage1_ms + p["ms"]) / 1e3))
         write_results_csv(out / f"{m}_{name}.csv", rows)
     rows = table_rows(ev)
-    md = [f"# {ev.dataset} / {ev.split}: oracle windows (GT boxes), run {ev.run}", "",
-          markdown_table(rows, ev), "", verdict(rows, ev), "",
+    md = [f"# {ev.dataset} / {ev.split}: {windows_label(ev)}, run {ev.run}", "",
+          markdown_table(rows, ev), "", verdict(rows, ev), "", *search_lines(ev),
           f"Device: {ev.device}. Stages: "
           + "; ".join(f"{k}: {v}" for k, v in ev.sources.items()) + "."]
     if ev.skipped:
@@ -205,12 +205,54 @@ def write_results(ev, out_dir, timings=None, frames=4) -> dict:
     _overlays(ev, out / "overlays.png", frames)
     if timings:
         write_text(out / "runtime.md", runtime_table(timings, ev.device))
-    summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run, "oracle_windows": True,
+    summary = {"dataset": ev.dataset, "split": ev.split, "run": ev.run,
+               "oracle_windows": ev.windows == "oracle", "windows": ev.windows,
+               "search": search_summary(ev),
                "device": ev.device, "sources": ev.sources, "skipped_objects": ev.skipped,
                "rows": rows, "definitions": definitions(ev.methods),
                "verdict": verdict(rows, ev), "timings_ms": timings or []}
     write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def windows_label(ev, short: bool = False) -> str:
+    """Where the evaluation's windows came from, as every report must say."""
+    if ev.windows == "search":
+        return "search windows" if short else "search windows (detection mode: no GT boxes)"
+    return "oracle windows" if short else "oracle windows (GT boxes)"
+
+
+def search_summary(ev) -> dict | None:
+    """Detection mode's numbers per object and over all: instances, recall (IoU >= 0.5
+    with the GT bbox_obj), the share found present, median IoU and ms per frame."""
+    if ev.windows != "search":
+        return None
+    per, ious, present, ms = {}, [], [], []
+    for obj_id, r in ev.objects.items():
+        s = r.search
+        per[obj_id] = {"instances": len(s["iou"]), "recall": float(np.mean(s["iou"] >= 0.5)),
+                       "present": float(np.mean(s["present"])),
+                       "median_iou": float(np.median(s["iou"])),
+                       "ms_per_frame": float(np.median(s["ms"][1:] or s["ms"]))}
+        ious += list(s["iou"])
+        present += list(s["present"])
+        ms += list(s["ms"][1:])
+    return {"objects": per, "instances": len(ious),
+            "recall": float(np.mean(np.asarray(ious) >= 0.5)),
+            "present": float(np.mean(present)), "median_iou": float(np.median(ious)),
+            "ms_per_frame": float(np.median(ms)) if ms else float("nan")}
+
+
+def search_lines(ev) -> list[str]:
+    """The results.md lines of detection mode (none for oracle windows)."""
+    s = search_summary(ev)
+    if s is None:
+        return []
+    return [f"Search: {s['instances']} instances, recall (IoU >= 0.5 with the GT bbox_obj) "
+            f"{100 * s['recall']:.1f}%, found present {100 * s['present']:.1f}%, median IoU "
+            f"{s['median_iou']:.2f}, median {s['ms_per_frame']:.0f} ms per frame for the "
+            f"search (the first frame, compiling, left out); per object: " + "; ".join(
+                f"{o}: {100 * v['recall']:.1f}%" for o, v in s["objects"].items()) + ".", ""]
 
 
 def runtime_table(timings: list, device: str) -> str:
@@ -240,7 +282,7 @@ def _curves(ev, path):
                "threshold (px)", ylabel="accuracy", ylim=(0, 1.02))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"{ev.dataset}/{ev.split}, oracle windows")
+    fig.suptitle(f"{ev.dataset}/{ev.split}, {windows_label(ev, short=True)}")
     write_figure(path, fig)
 
 
@@ -288,7 +330,8 @@ def _grouping_figure(ev, path, n=2, max_rows=8):
                          label="max over channels" if ax is ax_row[0] else "max over channels, "
                          "each / its max")
     axes[0][0].legend(loc="lower left", fontsize=7, framealpha=0.8)
-    fig.suptitle(f"Projection grouping on {ev.dataset}/{ev.split} (oracle windows): max "
+    fig.suptitle(f"Projection grouping on {ev.dataset}/{ev.split} "
+                 f"({windows_label(ev, short=True)}): max "
                  f"(DeepHMap) vs PG (DeepHMap++), the most occluded windows", fontsize=10)
     write_figure(path, fig)
 
@@ -338,5 +381,6 @@ def _overlays(ev, path, frames):
         Line2D([], [], color=c, ls=ls, label=METHODS[m].label)
         for m, (c, ls) in OVERLAY_STYLE.items() if m in ev.methods]
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=9)
-    fig.suptitle(f"Poses on {ev.dataset}/{ev.split} (oracle windows)", fontsize=11)
+    fig.suptitle(f"Poses on {ev.dataset}/{ev.split} ({windows_label(ev, short=True)})",
+                 fontsize=11)
     write_figure(path, fig)

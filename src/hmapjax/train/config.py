@@ -28,6 +28,16 @@ class ConfigError(ValueError):
     a workdir holding another config's run."""
 
 
+def warmup_cosine(c, learning_rate: float, warmup_steps: int,
+                  final_lr_fraction: float = 0.05) -> None:
+    """Set c.optimizer's schedule: a linear warm-up over warmup_steps to learning_rate,
+    then a cosine to final_lr_fraction of it at c.steps."""
+    c.optimizer.learning_rate = learning_rate
+    c.optimizer.schedule = "warmup_cosine"
+    c.optimizer.warmup_steps = warmup_steps
+    c.optimizer.final_lr_fraction = final_lr_fraction
+
+
 def choose_arg(arg, args, default: str) -> str:
     """A config file's `get_config(arg)` argument: `default` when None or empty, else one
     of `args`, or a ConfigError (a ValueError) listing them."""

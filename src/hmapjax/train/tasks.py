@@ -156,8 +156,14 @@ def _grouping_task(config):
     return GroupingTask(config)
 
 
+def _detector_task(config):
+    from hmapjax.train.detector_task import DetectorTask
+
+    return DetectorTask(config)
+
+
 TASKS = {"toy": ToyTask, "heatmap": _heatmap_task, "corrnet": _corrnet_task,
-         "grouping": _grouping_task}
+         "grouping": _grouping_task, "detector": _detector_task}
 
 
 def get_task(config):

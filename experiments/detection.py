@@ -1,0 +1,233 @@
+"""Detection mode against oracle mode on the same instances (issue 19), with the shipped
+run zoo/lmo-tiny: the search's recall, its false positives on frames without the object,
+its time per frame beside the oracle path's, and the poses of DeepHMap and DeepHMap++ in
+both modes with paired-bootstrap intervals. Writes docs/tables/detection.{md,csv,png}.
+
+    python experiments/detection.py --split val   # development: the absent threshold
+    python experiments/detection.py               # the test table, scored once
+
+Instances: every lmo-tiny instance at least 10% visible (BOP19's targets, as every table);
+recall is also given on those at least half visible (the issue's criterion). Absent
+frames, where the object is certainly not: ABSENT_FRAMES frames of clutter alone
+(synth/backgrounds.py, the generator of the datasets' backgrounds; seeds of their own per
+split), and for objects outside lm-tiny's library (4 and 5) lm-tiny's frames of the split,
+which show its objects 1-3 (annotated or as distractors): other objects in the scene. An
+lm-tiny frame cannot serve objects 1-3: its distractors are unannotated. Time: Estimator.predict on
+TIME_FRAMES frames with and without the GT box (the first, compiling, left out), the
+search alone, on this machine's CPU; the paper's 130 ms (60 with its parallel trick) is a
+GTX 1080 Ti.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from zoo_eval import DEFAULT_RUN, OUT, SPLIT, ci_text, dataset, write
+
+METHODS = ("deephmap", "deephmappp")
+ABSENT_FRAMES = 30
+ABSENT_SEED = 19
+TIME_FRAMES = 9
+COMMAND = "python experiments/detection.py"
+
+
+def _inside(uv, size) -> np.ndarray:
+    """(W,) every GT corner (W,8,2) inside the window of `size` px."""
+    return np.all((uv >= -0.5) & (uv <= size - 0.5), axis=(1, 2))
+
+
+def clutter_frames(split: str, n: int = ABSENT_FRAMES):
+    """n frames (480, 640, 3) uint8 of procedural clutter alone, the same per split."""
+    import jax
+
+    from hmapjax.synth.backgrounds import background
+    from hmapjax.synth.scenes import HEIGHT, WIDTH
+
+    key = jax.random.fold_in(jax.random.key(ABSENT_SEED), ("val", "test").index(split))
+    for k in jax.random.split(key, n):
+        yield np.round(255 * np.asarray(background(k, HEIGHT, WIDTH))).astype(np.uint8)
+
+
+def absent_scores(est, K, obj_id: int, split: str, other: Path | None) -> dict:
+    """The search's best score for obj_id on frames without it: {"clutter": [...],
+    "others": [...]} (others: up to ABSENT_FRAMES frames of the dataset `other`'s split,
+    whose library lacks obj_id; empty when other is None)."""
+    from hmapjax import bop
+
+    out = {"clutter": [est.search_window(rgb, K, obj_id)[1]
+                       for rgb in clutter_frames(split)], "others": []}
+    if other is None:
+        return out
+    for scene in bop.load_split(other, split):
+        for im in scene.images.values():
+            rgb = bop.load_image(scene.path, im.im_id)
+            out["others"].append(est.search_window(rgb, im.K, obj_id)[1])
+            if len(out["others"]) == ABSENT_FRAMES:
+                return out
+    return out
+
+
+def frame_times(est, root: Path, obj_id: int, split: str, frames: int = TIME_FRAMES) -> dict:
+    """Median ms of Estimator.predict (DeepHMap and DeepHMap++) per frame without boxes
+    (search + pose), with the GT box (oracle), and of the search alone."""
+    from hmapjax import bop
+
+    t = {"search": [], "oracle": [], "whole": []}
+    for n, (sdir, im, _, g) in enumerate(bop.iter_instances(root, split, obj_id, 0.5,
+                                                            limit=frames + 1)):
+        rgb = bop.load_image(sdir, im.im_id)
+        calls = (("search", est.search_window, (rgb, im.K, obj_id), {}),
+                 ("oracle", est.predict, (rgb, im.K, [obj_id]),
+                  {"methods": METHODS, "boxes": {obj_id: g.info.bbox_obj}}),
+                 ("whole", est.predict, (rgb, im.K, [obj_id]), {"methods": METHODS}))
+        for key, fn, args, kwargs in calls:
+            t0 = time.perf_counter()
+            fn(*args, **kwargs)
+            if n:
+                t[key].append(1e3 * (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in t.items()}
+
+
+def best_threshold(present, absent) -> float:
+    """The absent threshold with the fewest errors (present scores under it plus absent
+    scores at or over it): the middle of the best gap between sorted scores."""
+    cand = np.unique(np.concatenate([present, absent, [0.0, 1.0]]))
+    mids = (cand[:-1] + cand[1:]) / 2
+    err = [(present < t).sum() + (absent >= t).sum() for t in mids]
+    return float(mids[int(np.argmin(err))])
+
+
+def _fp(row, kind: str) -> str:
+    n = row[f"absent_{kind}"]
+    return f"{100 * row[f'fp_{kind}']:.1f}% of {n:.0f}" if n else "-"
+
+
+def run(run_dir, split: str, data: Path | None = None, other: Path | None = None,
+        out: Path = OUT, time_frames: int = TIME_FRAMES, log=print) -> Path:
+    """The table (module docstring) of run_dir on data's split (default: the zoo's
+    lmo-tiny), false positives on clutter frames and on other's frames (default lm-tiny;
+    False: clutter alone), written to out."""
+    import matplotlib.pyplot as plt
+
+    from hmapjax import bop
+    from hmapjax.metrics import paired_bootstrap
+    from hmapjax.pipeline import harness
+    from hmapjax.pipeline.estimator import Estimator
+    from hmapjax.pipeline.report import correct
+
+    data = Path(data) if data is not None else dataset("lmo-tiny")
+    other = dataset("lm-tiny") if other is None else other
+    other_ids = set(bop.load_models_info(other / "models" / "models_info.json")) \
+        if other else set()
+    est = Estimator.from_run(run_dir, models_info=bop.load_models_info(
+        data / "models" / "models_info.json"))
+    thr = est.search_config.absent_threshold
+    ev = {m: harness.evaluate(run_dir, data, split, methods=list(METHODS), timings=False,
+                              windows=m, estimator=est) for m in harness.WINDOW_MODES}
+    rows, pooled = [], {k: ([], []) for k in (("deephmap", "proj2d_5px"),
+                                              ("deephmappp", "proj2d_5px"),
+                                              ("deephmap", "add_0.1d"),
+                                              ("deephmappp", "add_0.1d"))}
+    present_scores, absent_all = [], []
+    K = next(bop.iter_instances(data, split, next(iter(ev["search"].objects)), 0.0))[1].K
+    for o, r in ev["search"].objects.items():
+        s = r.search
+        half = r.visib >= 0.5
+        fp = absent_scores(est, K, o, split, None if o in other_ids or not other else other)
+        absent_all += fp["clutter"] + fp["others"]
+        present_scores += list(s["scores"][half])
+        times = frame_times(est, data, o, split, time_frames)
+        row = {"obj_id": o, "instances": len(s["iou"]),
+               "recall_visib50": float(np.mean(s["iou"][half] >= 0.5)),
+               "instances_visib50": int(half.sum()),
+               "recall": float(np.mean(s["iou"] >= 0.5)),
+               "corners_in_window": float(np.mean(_inside(r.uv_gt, 128))),
+               "present": float(np.mean(s["present"])),
+               **{f"fp_{k}": float(np.mean(np.asarray(v) >= thr)) if v else float("nan")
+                  for k, v in fp.items()},
+               **{f"absent_{k}": len(v) for k, v in fp.items()},
+               "search_ms": times["search"], "whole_ms": times["whole"],
+               "oracle_ms": times["oracle"], "ratio": times["whole"] / times["oracle"]}
+        for (m, k), (a, b) in pooled.items():
+            ca = correct(ev["oracle"], o, m, k)
+            cb = correct(ev["search"], o, m, k)
+            a.append(ca)
+            b.append(cb)
+            row[f"{m}_{k}_oracle"] = float(ca.mean())
+            row[f"{m}_{k}_search"] = float(cb.mean())
+        rows.append(row)
+    ci = {mk: paired_bootstrap(np.concatenate(a), np.concatenate(b))
+          for mk, (a, b) in pooled.items()}
+    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0] if k != "obj_id"}
+    rows.append({"obj_id": "mean", **mean})
+    head = ["object", "instances", "recall (>= 50% visible)", "recall (all)",
+            "corners in window", "false positives: clutter frames",
+            "false positives: frames of other objects", "search ms",
+            "whole frame ms", "oracle ms", "whole / oracle",
+            "DeepHMap 2D 5 px oracle / search", "DeepHMap++ 2D 5 px oracle / search",
+            "DeepHMap ADD(-S) oracle / search", "DeepHMap++ ADD(-S) oracle / search"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [str(r["obj_id"]), f"{r['instances']:.0f}",
+                 f"{100 * r['recall_visib50']:.1f}%", f"{100 * r['recall']:.1f}%",
+                 f"{100 * r['corners_in_window']:.1f}%",
+                 _fp(r, "clutter"), _fp(r, "others"),
+                 f"{r['search_ms']:.0f}", f"{r['whole_ms']:.0f}", f"{r['oracle_ms']:.0f}",
+                 f"{r['ratio']:.1f}x"]
+        for m, k in (("deephmap", "proj2d_5px"), ("deephmappp", "proj2d_5px"),
+                     ("deephmap", "add_0.1d"), ("deephmappp", "add_0.1d")):
+            cells.append(f"{100 * r[f'{m}_{k}_oracle']:.1f}% / {100 * r[f'{m}_{k}_search']:.1f}%")
+        lines.append("| " + " | ".join(cells) + " |")
+    pres = np.asarray(present_scores)
+    absn = np.asarray(absent_all if absent_all else [np.nan])
+    notes = [
+        f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
+        f"{'the detector' if est.detector is not None else 'stage 1 alone'} "
+        f"(pipeline/search.py), absent threshold {thr:g}. Poses: the same instances in "
+        "both modes; an instance the search calls absent is a failure.",
+        "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
+        + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
+        f"Scores: present instances (>= 50% visible) median {np.median(pres):.2f} "
+        f"(5th percentile {np.percentile(pres, 5):.2f}); absent frames median "
+        f"{np.median(absn):.2f} (95th percentile {np.percentile(absn, 95):.2f}); the "
+        f"threshold with the fewest errors on them: {best_threshold(pres, absn):.2f}.",
+        "ms: median per frame on the development CPU (2 cores), after compilation: the "
+        "search alone, Estimator.predict without boxes (search + stage 1 + both methods) and "
+        "with the GT box; the paper: 130 ms for the search (60 with its parallel trick) on a "
+        "GTX 1080 Ti."]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    axes[0].hist([pres, absn], bins=20, range=(0, 1), label=["object present", "absent"])
+    axes[0].axvline(thr, color="k", ls="--", label=f"threshold {thr:g}")
+    axes[0].set(xlabel="search score", ylabel="frames", title=f"search scores ({split})")
+    axes[0].legend()
+    ious = np.concatenate([r.search["iou"] for r in ev["search"].objects.values()])
+    axes[1].hist(ious, bins=20, range=(0, 1))
+    axes[1].axvline(0.5, color="k", ls="--")
+    axes[1].set(xlabel="IoU with the GT bbox_obj", ylabel="instances",
+                title="search boxes")
+    fig.tight_layout()
+    name = "detection" if split == SPLIT else f"detection_{split}"
+    path = write(name, f"Detection mode vs oracle windows, lmo-tiny {split}",
+                 COMMAND + ("" if split == SPLIT else f" --split {split}"),
+                 "\n".join(lines), notes, rows, fig, out)
+    plt.close(fig)
+    log(path.read_text())
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", default=str(DEFAULT_RUN))
+    ap.add_argument("--split", default=SPLIT, choices=("val", "test"))
+    a = ap.parse_args(argv)
+    run(a.run, a.split)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

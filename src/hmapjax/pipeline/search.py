@@ -1,0 +1,227 @@
+"""Detection mode: object windows without GT boxes (paper sec. 4.4's sliding-window search).
+
+Two searches, each one compiled program per (object, frame size), no Python loop over
+windows:
+
+* `detector_search` (a run with a `detector/` stage, models/detector.py): the frame
+  through the objectness net once for every object, its local maxima as candidates, best
+  first, boxes regressed per candidate.
+* `stage1_search` (no detector; the paper's own recipe): candidate windows at the sizes
+  the object has at `depths` (its diameter, the camera's focal length) on a grid of
+  `stride` x the window side; coarse: each window's centre patch through stage 1 alone,
+  scored by the mean of its 8 channels' maxima (the merged peaks' confidences), each
+  predicting the object centre as the mean of its 8 peaks; fine: around the best `top_k`
+  (non-maximum suppressed) predicted centres, windows at `fine_scales` of the level's
+  side merged from `fine_patches` grid patches, scored the same way; the best is
+  re-centred on its peaks' mean. Measured (docs/results.md, "Detection mode") it finds
+  the object far less often than the detector: stage 1 only ever saw windows centred on
+  its object, and its peaks are as strong on clutter.
+
+Both return `Detections`: boxes (k,4) bbox xywh in frame px (before the window's
+DEFAULT_SCALE), scores (k,) best first. `present(score, threshold)` is the "object
+absent" decision: a best score under the threshold (chosen on val frames with and without
+the object, SearchConfig.absent_threshold) says the object is not in the frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from hmapjax.data.windows import DEFAULT_SCALE, crop_window
+from hmapjax.models.detector import decode, downscale
+from hmapjax.models.hourglass import merged_window_maps
+from hmapjax.pipeline.stage1 import grid_offsets
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The searches' knobs. depths (mm) / stride / top_k / fine_patches / fine_scales:
+    stage1_search (module docstring); top_k is also how many candidates detector_search
+    keeps; nms_iou: candidates overlapping a better one more than this are dropped;
+    absent_threshold: a best score below it means "absent" (detector scores are
+    sigmoid probabilities). 0.46: the fewest errors on lmo-tiny's val frames between the
+    zoo detector's best scores of instances at least half visible (median 0.81) and of
+    clutter frames and frames of other objects (median 0.25): `python
+    experiments/detection.py --split val`, docs/results.md "Detection mode"."""
+
+    depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
+    stride: float = 0.5
+    top_k: int = 6
+    fine_patches: int = 16
+    fine_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
+    nms_iou: float = 0.3
+    absent_threshold: float = 0.46
+
+
+class Detections(NamedTuple):
+    boxes: np.ndarray  # (k,4) bbox xywh, frame px
+    scores: np.ndarray  # (k,) best first
+
+    def best(self):
+        return np.asarray(self.boxes[0], np.float64), float(self.scores[0])
+
+
+def present(score: float, config: SearchConfig) -> bool:
+    """The object is in the frame: its best search score reaches the absent threshold."""
+    return bool(score >= config.absent_threshold)
+
+
+def nms(boxes, scores, iou: float, k: int):
+    """Greedy non-maximum suppression: the indices (<= k) of boxes (n,4) xywh kept, best
+    score first, each overlapping no better kept box by more than `iou`."""
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    keep = []
+    for i in order:
+        if all(_iou(boxes[i], boxes[j]) <= iou for j in keep):
+            keep.append(int(i))
+        if len(keep) == k:
+            break
+    return keep
+
+
+def _iou(a, b) -> float:
+    lo = np.maximum(a[:2], b[:2])
+    hi = np.minimum(a[:2] + a[2:], b[:2] + b[2:])
+    inter = float(np.prod(np.maximum(hi - lo, 0.0)))
+    union = float(np.prod(a[2:]) + np.prod(b[2:])) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def square(centre, side):
+    """Square box(es) xywh of `side` centred on `centre` (...,2) (u, v) pixel centres."""
+    c = np.asarray(centre, np.float32)
+    s = np.broadcast_to(np.asarray(side, np.float32), c.shape[:-1])
+    return np.stack([c[..., 0] - (s - 1) / 2, c[..., 1] - (s - 1) / 2, s, s], -1)
+
+
+# -- the detector ------------------------------------------------------------------------
+
+@partial(jax.jit, static_argnums=(2,))
+def _detect(det, frame, k):
+    x = downscale(frame[None], det.config)
+    logits, log_size = nnx.merge(det.graphdef, det.state)(x)
+    return decode(logits[0], log_size[0], det.config, k=k)
+
+
+def detector_search(det, frame, obj_ids, channels, config: SearchConfig = SearchConfig()):  # noqa: B008
+    """{obj_id: Detections} of a frame (H,W,3) in [0, 1] for obj_ids, by the detector
+    det (be.Net) whose output channel of object o is channels[o]. One net pass for every
+    object; then per object the IoU NMS of its candidates."""
+    boxes, scores = _detect(det, jnp.asarray(frame, jnp.float32), 2 * config.top_k)
+    boxes, scores = np.asarray(boxes), np.asarray(scores)
+    out = {}
+    for o in obj_ids:
+        c = channels[o]
+        keep = nms(boxes[c], scores[c], config.nms_iou, config.top_k)
+        out[o] = Detections(boxes[c][keep], scores[c][keep])
+    return out
+
+
+# -- stage 1 alone ---------------------------------------------------------------------
+
+def candidate_windows(shape, K, diameter: float, config: SearchConfig = SearchConfig()):  # noqa: B008
+    """The coarse windows (n,4) (square, the window's own side: DEFAULT_SCALE x the
+    object's expected bbox side f * diameter / z at each depth z) on a grid of
+    config.stride x the side, centres from half a step inside the frame, and each one's
+    depth level (n,)."""
+    H, W = shape
+    f = float(np.sqrt(K[0][0] * K[1][1]))
+    out, level = [], []
+    for i, z in enumerate(config.depths):
+        side = DEFAULT_SCALE * f * diameter / z
+        step = max(config.stride * side, 4.0)
+        vs = np.arange(step / 2, H, step)
+        us = np.arange(step / 2, W, step)
+        cu, cv = np.meshgrid(us, vs)
+        c = np.stack([cu.ravel(), cv.ravel()], -1)
+        out.append(square(c, side))
+        level += [i] * len(c)
+    return np.concatenate(out).astype(np.float32), np.asarray(level)
+
+
+def _peaks(maps, boxes, origin, stride, S):
+    """Per window: its maps' (n,h,w,8) channel maxima (n,8) and their frame positions
+    (n,8,2) (u, v); map pixel j sits at window px origin + stride * (j + 0.5) - 0.5."""
+    n, h, w, C = maps.shape
+    flat = maps.reshape(n, h * w, C)
+    val, idx = flat.max(1), flat.argmax(1)
+    r, c = (idx // w).astype(jnp.float32), (idx % w).astype(jnp.float32)
+    wr = origin[:, 0:1] + stride * (r + 0.5) - 0.5
+    wc = origin[:, 1:2] + stride * (c + 0.5) - 0.5
+    s = boxes[:, 2:3] / S
+    u = boxes[:, 0:1] + (wc + 0.5) * s - 0.5
+    v = boxes[:, 1:2] + (wr + 0.5) * s - 0.5
+    return val, jnp.stack([u, v], -1)
+
+
+def centre_patch_peaks(net, frame, boxes, K):
+    """Coarse step: each window's (n,4) centre patch (the middle P/S of it) through stage 1
+    at the window-centre offset -> (channel maxima (n,8), frame positions (n,8,2)). Pure;
+    the caller jits it (stage1_search) or calls it on one window at a time (the tests)."""
+    cfg = net.config
+    S, P = cfg.heatmap_size, cfg.patch_size
+    side = boxes[:, 2:3]
+    f = P / S
+    pb = jnp.concatenate([boxes[:, :2] + (side - side * f) / 2, boxes[:, 2:] * f], -1)
+    patches = crop_window(frame, pb, K, size=P)["image"]
+    off = jnp.full((boxes.shape[0], 2), (S - P) // 2, jnp.int32)
+    out = nnx.merge(net.graphdef, net.state)(patches, off, train=False)
+    canvas = cfg.canvas or S
+    origin = (off - (canvas - P) // 2 if cfg.canvas else jnp.zeros_like(off)).astype(
+        jnp.float32)
+    return _peaks(out.astype(jnp.float32), boxes, origin, canvas / out.shape[1], S)
+
+
+def merged_peaks(net, frame, boxes, K, n_patches: int):
+    """Fine step: windows (n,4) merged from n_patches grid patches -> (channel maxima (n,8),
+    frame positions (n,8,2)). Pure (jit it)."""
+    cfg = net.config
+    S, P = cfg.heatmap_size, cfg.patch_size
+    win = crop_window(frame, boxes, K, size=S)["image"]
+    offs = jnp.asarray(grid_offsets(S, P, n_patches))
+    model = nnx.merge(net.graphdef, net.state)
+
+    def one(w):
+        p = jax.vmap(lambda o: jax.lax.dynamic_slice(w, (o[0], o[1], 0), (P, P, 3)))(offs)
+        return merged_window_maps(model(p, offs, train=False), offs, cfg)
+
+    maps = jax.vmap(one)(win)
+    return _peaks(maps, boxes, jnp.zeros((boxes.shape[0], 2)), 1.0, S)
+
+
+_coarse = jax.jit(centre_patch_peaks)
+_fine = jax.jit(merged_peaks, static_argnums=(4,))
+
+
+def window_score(values):
+    """A window's score from its channel maxima (...,8): their clipped mean."""
+    return jnp.maximum(values, 0.0).mean(-1)
+
+
+def stage1_search(net, frame, K, diameter: float, config: SearchConfig = SearchConfig()):  # noqa: B008
+    """Detections of one object in a frame (H,W,3) in [0, 1] by its stage-1 net alone
+    (module docstring): one compiled coarse pass over every candidate window, one compiled
+    fine pass over top_k x len(fine_scales) windows."""
+    frame = jnp.asarray(frame, jnp.float32)
+    Kj = jnp.asarray(K, jnp.float32)
+    boxes, _ = candidate_windows(frame.shape[:2], np.asarray(K), diameter, config)
+    val, uv = _coarse(net, frame, jnp.asarray(boxes), Kj)
+    score = np.asarray(window_score(val))
+    centre = np.asarray(uv).mean(1)
+    cand = square(centre, boxes[:, 2] / DEFAULT_SCALE)  # predicted object boxes
+    keep = nms(cand, score, config.nms_iou, config.top_k)
+    fine = np.concatenate([square(centre[keep], boxes[keep, 2] * s)
+                           for s in config.fine_scales]).astype(np.float32)
+    val, uv = _fine(net, frame, jnp.asarray(fine), Kj, config.fine_patches)
+    score = np.asarray(window_score(val))
+    centre = np.asarray(uv).mean(1)
+    cand = square(centre, fine[:, 2] / DEFAULT_SCALE)
+    keep = nms(cand, score, config.nms_iou, config.top_k)
+    return Detections(cand[keep], score[keep])

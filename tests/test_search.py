@@ -1,0 +1,322 @@
+"""Detection mode: the detector's targets, loss and decoding against hand-checked cases, the
+stage-1 search's batched programs against a loop over the same windows, NMS, and the
+detector task's batches."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hmapjax.models import detector as dm
+from hmapjax.pipeline import search
+
+NET = dm.DetectorConfig(n_objects=2, widths=(8, 8, 8), input_stride=4)  # stride 16
+
+
+def test_targets_put_the_peak_at_the_box_centre_cell():
+    # box centre (x + (w-1)/2, y + (h-1)/2) = (100, 50) -> cell col 100 // 16 = 6, row 3
+    boxes = np.zeros((2, 1, 4), np.float32)
+    boxes[0, 0] = [80.5, 40.5, 40, 20]
+    valid = np.array([[True], [False]])
+    t = dm.targets(boxes, valid, (8, 10), NET)
+    c = np.asarray(t["centre"])
+    assert c.shape == (8, 10, 2)
+    assert c[3, 6, 0] == 1.0 and c[..., 0].max() == 1.0 and np.argmax(c[..., 0]) == 3 * 10 + 6
+    assert np.all(c[..., 1] == 0.0)  # an invalid instance is no target
+    # the Gaussian of std 1 cell around the exact centre: cell (3, 7) is at (119.5, 55.5)
+    d2 = ((119.5 - 100) ** 2 + (55.5 - 50) ** 2) / 16**2
+    np.testing.assert_allclose(c[3, 7, 0], np.exp(-0.5 * d2), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(t["size"])[0, 0], np.log([40.0, 20.0]), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(t["cell"])[0, 0], [3, 6])
+    # the offset head's target: the centre in cells from the cell's corner (pixel edges
+    # at -0.5): ((100 + 0.5) / 16 - 6, (50 + 0.5) / 16 - 3)
+    np.testing.assert_allclose(np.asarray(t["offset"])[0, 0], [0.28125, 0.15625], rtol=1e-6)
+
+
+def test_the_offset_head_places_the_centre_and_is_trained_at_the_peak_cell():
+    net = dm.DetectorConfig(n_objects=1, widths=(8, 8, 8), offset=True)
+    logits = np.full((8, 10, 1), -8.0, np.float32)
+    logits[3, 6, 0] = 3.0
+    box = np.zeros((8, 10, 1, 4), np.float32)
+    box[3, 6, 0] = [np.log(40.0), np.log(20.0), 0.25, 0.75]
+    b, _ = dm.decode(jnp.asarray(logits), jnp.asarray(box), net, k=1)
+    # centre (16 * 6.25 - 0.5, 16 * 3.75 - 0.5) = (99.5, 59.5)
+    np.testing.assert_allclose(np.asarray(b)[0, 0], [99.5 - 19.5, 59.5 - 9.5, 40, 20], atol=1e-4)
+    # the loss's box terms: |log size error| + |offset error| summed, at the GT cell only
+    gt = np.asarray([[[80.5, 40.5, 40, 20]]], np.float32)  # centre (100, 50): cell (3, 6)
+    t = jax.tree.map(lambda a: a[None], dm.targets(gt, np.array([[True]]), (8, 10), net))
+    pred = np.zeros((1, 8, 10, 1, 4), np.float32)
+    pred[0, 3, 6, 0] = [np.log(40.0) + 0.1, np.log(20.0), 0.28125 - 0.2, 0.15625]
+    pred[0, 0, 0, 0] = 9.0  # elsewhere: no box loss
+    _, parts = dm.detector_loss(jnp.asarray(logits[None]), jnp.asarray(pred), t)
+    assert float(parts["size_loss"]) == pytest.approx(0.1, abs=1e-5)
+    assert float(parts["offset_loss"]) == pytest.approx(0.2, abs=1e-5)
+    from flax import nnx
+
+    model = dm.Detector(net, rngs=nnx.Rngs(0))
+    c, bx = model(jnp.zeros((2, 32, 48, 3)))
+    assert c.shape == (2, 8, 12, 1) and bx.shape == (2, 8, 12, 1, 4)  # input px / 4
+
+
+def test_focal_loss_matches_a_numpy_port():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(4, 5, 2)).astype(np.float32)
+    target = rng.uniform(size=(4, 5, 2)).astype(np.float32)
+    target[1, 2, 0] = target[3, 4, 1] = 1.0
+    p = 1 / (1 + np.exp(-logits.astype(np.float64)))
+    pos = target == 1.0
+    ref = (np.sum(-((1 - p) ** 2) * np.log(p) * pos)
+           + np.sum(-((1 - target) ** 4) * p**2 * np.log(1 - p) * ~pos)) / pos.sum()
+    np.testing.assert_allclose(float(dm.focal_loss(jnp.asarray(logits), jnp.asarray(target))),
+                               ref, rtol=1e-5)
+
+
+def test_decode_reads_back_the_peak_centre_and_size():
+    h, w = 8, 10
+    logits = np.full((h, w, 2), -8.0, np.float32)
+    logits[3, 6, 0] = 3.0  # a lone peak: the 3x3 soft-argmax stays on the cell centre
+    logits[5, 2, 1], logits[5, 3, 1] = 2.0, 2.0  # a tie between two cells: both are maxima
+    log_size = np.zeros((h, w, 2, 2), np.float32)
+    log_size[3, 6, 0] = np.log([40.0, 20.0])
+    boxes, scores = dm.decode(jnp.asarray(logits), jnp.asarray(log_size), NET, k=2)
+    b, s = np.asarray(boxes), np.asarray(scores)
+    np.testing.assert_allclose(s[0, 0], 1 / (1 + np.exp(-3.0)), rtol=1e-6)
+    # cell (3, 6): centre (16 * 6 + 7.5, 16 * 3 + 7.5) = (103.5, 55.5); box 40 x 20 around it
+    np.testing.assert_allclose(b[0, 0], [103.5 - 19.5, 55.5 - 9.5, 40.0, 20.0], atol=1e-3)
+    # the tie: both cells are 3x3 maxima; around (5, 2) the right column holds the other
+    # p1, so the soft-argmax column is 2 + (p1 - pn) / (2 p1 + 7 pn)
+    p1, pn = 1 / (1 + np.exp(-2.0)), 1 / (1 + np.exp(8.0))
+    col = 2 + (p1 - pn) / (2 * p1 + 7 * pn)
+    assert s[1, 0] == pytest.approx(p1) and s[1, 1] == pytest.approx(p1)
+    left = int(np.argmin(b[1, :, 0]))
+    np.testing.assert_allclose(b[1, left, :2], [16 * col + 7.5 - 0.0, 16 * 5 + 7.5], atol=1e-3)
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [50, 50, 10, 10], [2, 0, 10, 10]],
+                     np.float32)
+    scores = np.array([0.5, 0.9, 0.4, 0.8])
+    # box 1 (best) overlaps 0 (IoU 81/119) and 3 (IoU 81/119): both dropped; 2 is apart
+    assert search.nms(boxes, scores, 0.3, 5) == [1, 2]
+    assert search.nms(boxes, scores, 0.3, 1) == [1]
+    assert search.nms(boxes, scores, 0.99, 5) == [1, 3, 0, 2]
+
+
+def test_candidate_windows_tile_the_frame_at_each_depth():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cfg = search.SearchConfig(depths=(1000.0, 500.0), stride=0.5)
+    boxes, level = search.candidate_windows((480, 640), K, 100.0, cfg)
+    # depth 1000: side 1.5 * 500 * 100 / 1000 = 75, step 37.5: centres 18.75 + 37.5 k
+    n0 = len(np.arange(18.75, 640, 37.5)) * len(np.arange(18.75, 480, 37.5))
+    n1 = len(np.arange(37.5, 640, 75.0)) * len(np.arange(37.5, 480, 75.0))
+    assert (level == 0).sum() == n0 and (level == 1).sum() == n1
+    np.testing.assert_allclose(boxes[level == 0][:, 2], 75.0)
+    np.testing.assert_allclose(boxes[level == 1][:, 2], 150.0)
+    np.testing.assert_allclose(boxes[0], [18.75 - 37.0, 18.75 - 37.0, 75.0, 75.0])
+
+
+def _shipped_stage1(obj_id=2):
+    from hmapjax.pipeline import backend as be
+    from hmapjax.runs import restore_params
+
+    model, _, _ = restore_params(f"zoo/lmo-tiny/stage1/obj_{obj_id:06d}", task="heatmap")
+    return be.Net.of(model, model.config)
+
+
+def test_the_batched_search_equals_a_loop_over_its_windows(lmo_tiny):
+    # issue 19: the compiled search scores every candidate window as a loop over the same
+    # windows would, one window at a time
+    from hmapjax import bop
+
+    net = _shipped_stage1()
+    sdir, im, _, g = next(bop.iter_instances(lmo_tiny, "test", 2, 0.5))
+    frame = jnp.asarray(bop.load_image(sdir, im.im_id), jnp.float32) / 255.0
+    K = jnp.asarray(im.K, jnp.float32)
+    boxes, _ = search.candidate_windows(frame.shape[:2], np.asarray(im.K), 82.0)
+    pick = jnp.asarray(boxes[::37][:6])
+    val, uv = jax.jit(search.centre_patch_peaks)(net, frame, pick, K)
+    for i in range(len(pick)):
+        v1, u1 = search.centre_patch_peaks(net, frame, pick[i:i + 1], K)
+        np.testing.assert_allclose(np.asarray(val[i]), np.asarray(v1[0]), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(uv[i]), np.asarray(u1[0]), atol=1e-3)
+    fv, fuv = jax.jit(search.merged_peaks, static_argnums=(4,))(net, frame, pick[:3], K, 4)
+    from hmapjax.data.windows import crop_window
+    from hmapjax.pipeline.stage1 import merged_heatmaps
+
+    for i in range(3):  # against the estimator's own merge of the same window
+        w = crop_window(frame, pick[i], K, size=net.config.heatmap_size)["image"]
+        hm = np.asarray(merged_heatmaps(net.graphdef, net.state, w[None], 4, 32, "grid"))[0]
+        np.testing.assert_allclose(np.asarray(fv[i]), hm.max((0, 1)), rtol=1e-4, atol=1e-5)
+        r, c = np.unravel_index(hm.reshape(-1, 8).argmax(0), hm.shape[:2])
+        s = float(pick[i, 2]) / hm.shape[0]
+        u = float(pick[i, 0]) + (c + 0.5) * s - 0.5
+        np.testing.assert_allclose(np.asarray(fuv[i, :, 0]), u, atol=1e-3)
+
+
+def _white_bbox(img, thr=0.5):
+    """bbox xywh (frame px, input_stride 4) of the pixels above thr in a 1/4-res image."""
+    m = np.asarray(img).min(-1) > thr
+    rows, cols = np.where(m.any(1))[0], np.where(m.any(0))[0]
+    x0, x1, y0, y1 = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+    return np.array([4 * x0, 4 * y0, 4 * (x1 - x0), 4 * (y1 - y0)], np.float64)
+
+
+def test_detector_batches_move_the_boxes_with_the_pixels():
+    # a white square on black: after the random zoom / shift and a pasted white sprite, each
+    # target box bounds its white pixels (to the 4-px input grid)
+    import ml_collections
+
+    from hmapjax.train.detector_task import DetectorTask, detector_defaults
+
+    dc = detector_defaults()
+    dc.dataset, dc.obj_ids, dc.augment, dc.paste = "unused", (7, 9), "none", 1
+    c = ml_collections.ConfigDict({"detector": dc, "batch_size": 6})
+    task = DetectorTask(c)
+    img = np.zeros((1, 120, 160, 3), np.uint8)
+    img[0, 40:60, 50:80] = 255  # frame px x 200..319, y 160..239
+    boxes = np.zeros((1, 2, 1, 4), np.float32)
+    boxes[0, 0, 0] = [200, 160, 120, 80]
+    task.data = {"images": jnp.asarray(img), "boxes": jnp.asarray(boxes),
+                 "valid": jnp.asarray(np.array([[[True], [False]]]))}
+    sprite = np.zeros((2, 1, 64, 64, 3), np.uint8)
+    alpha = np.zeros((2, 1, 64, 64), bool)
+    sprite[:, :, 16:48, 24:40] = 255
+    alpha[:, :, 16:48, 24:40] = True
+    task.sprites = {"images": jnp.asarray(sprite), "alpha": jnp.asarray(alpha),
+                    "box": jnp.asarray(np.tile([[[24.0, 16, 16, 32]]], (2, 1, 1))),
+                    "log_side": jnp.asarray(np.log(np.full((2, 4), 96.0, np.float32)))}
+    checked = 0
+    for seed in range(3):
+        b = task.batch(c, jax.random.PRNGKey(seed), 0)
+        x, bx, v = (np.asarray(b[k]) for k in ("images", "boxes", "valid"))
+        assert bx.shape == (6, 2, 2, 4) and v[:, 1, 0].sum() == 0
+        for i in range(6):
+            # the pasted sprite's box: 96 px long side, 16 x 32 sprite px -> 48 x 96
+            obj = int(np.where(v[i, :, 1])[0][0])
+            np.testing.assert_allclose(bx[i, obj, 1, 2:], [48.0, 96.0], rtol=1e-5)
+            if not v[i, 0, 0]:
+                continue  # the square was shifted out of the frame
+            both = x[i].copy()
+            # mask out the sprite to measure the square alone
+            sx, sy, sw, sh = bx[i, obj, 1]
+            ys, xs = np.mgrid[0:120, 0:160]
+            cover = ((xs * 4 + 1.5 >= sx - 4) & (xs * 4 + 1.5 <= sx + sw + 4)
+                     & (ys * 4 + 1.5 >= sy - 4) & (ys * 4 + 1.5 <= sy + sh + 4))
+            box = bx[i, 0, 0]
+            if search._iou(np.asarray(box) + [-8, -8, 16, 16], np.asarray([sx, sy, sw, sh])) > 0:
+                continue  # the sprite landed on the square: its bbox is not the square's
+            square = _white_bbox(np.where(cover[..., None], 0.0, both))
+            np.testing.assert_allclose(square[:2], box[:2], atol=6.0)
+            np.testing.assert_allclose(square[2:], box[2:], atol=8.0)
+            # and the sprite's own white pixels fill its box
+            inside = np.where(cover[..., None], both, 0.0)
+            lo = np.maximum([sx, sy], 0.0)
+            hi = np.minimum([sx + sw, sy + sh], [640.0, 480.0])  # a sprite may overhang
+            np.testing.assert_allclose(_white_bbox(inside), [*lo, *(hi - lo)], atol=8.0)
+            checked += 1
+    assert checked >= 6
+
+
+@pytest.fixture(scope="module")
+def zoo_estimator(lmo_tiny):
+    from hmapjax import bop
+    from hmapjax.pipeline.estimator import Estimator
+
+    return Estimator.from_run("zoo/lmo-tiny", models_info=bop.load_models_info(
+        lmo_tiny / "models" / "models_info.json"))
+
+
+def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lmo_tiny,
+                                                                              zoo_estimator):
+    # issue 19: objects rendered at known poses (the fixture's val and test frames, none a
+    # training frame) are found with IoU >= 0.5; frames of clutter alone get the absent score
+    from hmapjax import bop, metrics
+    from hmapjax.synth.backgrounds import background
+
+    est = zoo_estimator
+    assert est.detector is not None and sorted(est.detector_channels) == [1, 2, 3, 4, 5]
+    found, missed = 0, []
+    for split in ("val", "test"):
+        for o in range(1, 6):
+            for sdir, im, _, g in bop.iter_instances(lmo_tiny, split, o, 0.1):
+                if g.info.visib_fract < 0.8:
+                    continue
+                box, score = est.search_window(bop.load_image(sdir, im.im_id), im.K, o)
+                iou = float(metrics.box_iou(box, g.info.bbox_obj))
+                if iou >= 0.5 and search.present(score, est.search_config):
+                    found += 1
+                else:
+                    missed.append((split, o, im.im_id))
+    # pinned: the one miss is object 1 in val frame 1 (84% visible), its best box elsewhere
+    assert found == 23 and missed == [("val", 1, 1)], (found, missed)
+    # several objects of a frame in one pass: the same boxes as one object at a time
+    sdir, im, _, _ = next(bop.iter_instances(lmo_tiny, "val", 1, 0.0))
+    rgb = bop.load_image(sdir, im.im_id)
+    every = est.search_objects(rgb, im.K, [1, 2, 3, 4, 5])
+    for o in range(1, 6):
+        one = est.search(rgb, im.K, o)
+        np.testing.assert_allclose(every[o].boxes, one.boxes, atol=1e-4)
+        np.testing.assert_allclose(every[o].scores, one.scores, atol=1e-6)
+    K = next(bop.iter_instances(lmo_tiny, "val", 1, 0.0))[1].K
+    called = []  # clutter alone: which (frame, object) the search calls present
+    for seed in range(4):
+        rgb = np.asarray(background(jax.random.key(100 + seed), 480, 640))
+        for o in range(1, 6):
+            _, score = est.search_window(rgb, K, o)
+            if search.present(score, est.search_config):
+                called.append((seed, o))
+    # pinned: 16 of the 20 absent (frame 1 for every object); the 4 false positives are
+    # the detector's measured rate on clutter (docs/results.md, "Detection mode")
+    assert called == [(0, 4), (2, 1), (2, 3), (3, 3)], called
+
+
+def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tiny,
+                                                                          zoo_estimator,
+                                                                          tmp_path):
+    # harness.evaluate(windows="search") on one object: its windows cut around the search's
+    # boxes, each box's IoU with the GT bbox_obj recomputed here, an instance called absent
+    # a failure whatever its pose
+    import dataclasses
+    import warnings
+
+    from hmapjax import bop, metrics
+    from hmapjax.pipeline import harness
+
+    est = dataclasses.replace(zoo_estimator, stage1={2: zoo_estimator._stage1(2)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the other objects are skipped, on purpose
+        ev = harness.evaluate("zoo/lmo-tiny", lmo_tiny, "val", methods=["deephmap"],
+                              timings=False, windows="search", estimator=est,
+                              progress=False)
+    r = ev.objects[2]
+    s = r.search
+    gts = [g.info.bbox_obj for *_, g in bop.iter_instances(lmo_tiny, "val", 2, 0.1)]
+    np.testing.assert_allclose(s["gt_boxes"], gts)
+    for i, (sdir, im, _, g) in enumerate(bop.iter_instances(lmo_tiny, "val", 2, 0.1)):
+        box, score = zoo_estimator.search_window(bop.load_image(sdir, im.im_id), im.K, 2)
+        np.testing.assert_allclose(s["boxes"][i], box, atol=1e-3)
+        np.testing.assert_allclose(s["iou"][i], metrics.box_iou(box, g.info.bbox_obj), 1e-5)
+        assert s["present"][i] == search.present(score, est.search_config)
+    assert ev.windows == "search" and len(s["ms"]) == len(gts)
+    assert s["present"].any()
+    from hmapjax.pipeline import report
+
+    summary = report.write_results(ev, tmp_path)  # the report says the mode, adds recall
+    assert summary["windows"] == "search" and not summary["oracle_windows"]
+    assert summary["search"]["recall"] == pytest.approx(np.mean(s["iou"] >= 0.5))
+    md = (tmp_path / "results.md").read_text()
+    assert md.startswith("# ") and "search windows (detection mode: no GT boxes)" in md
+    assert f"recall (IoU >= 0.5 with the GT bbox_obj) {100 * np.mean(s['iou'] >= 0.5):.1f}%" in md
+    # every call "absent" (a threshold no score reaches): every instance a failure
+    never = dataclasses.replace(est, search_config=dataclasses.replace(
+        est.search_config, absent_threshold=1.01))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ev = harness.evaluate("zoo/lmo-tiny", lmo_tiny, "val", methods=["deephmap"],
+                              timings=False, windows="search", estimator=never,
+                              progress=False, max_windows=2)
+    p = ev.objects[2].poses["deephmap"]
+    assert not ev.objects[2].search["present"].any() and not p["ok"].any()
+    assert np.all(np.isinf(p["proj2d_px"])) and np.all(np.isinf(p["add_mm"]))
