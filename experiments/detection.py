@@ -102,6 +102,17 @@ def best_threshold(present, absent) -> float:
     return float(mids[int(np.argmin(err))])
 
 
+def box_errors(boxes, gt_boxes) -> dict:
+    """How far the search's boxes (n,4) are from the GT bbox_obj (n,4): the centre's
+    distance over the GT box's longer side and the size ratio sqrt(area / GT area), each
+    as its 10th, 50th and 90th percentile."""
+    b, g = np.asarray(boxes, np.float64), np.asarray(gt_boxes, np.float64)
+    centre = np.linalg.norm((b[:, :2] + b[:, 2:] / 2) - (g[:, :2] + g[:, 2:] / 2), axis=1)
+    ratio = np.sqrt(b[:, 2] * b[:, 3] / (g[:, 2] * g[:, 3]))
+    return {"centre_err_side": np.percentile(centre / g[:, 2:].max(1), [10, 50, 90]),
+            "size_ratio": np.percentile(ratio, [10, 50, 90])}
+
+
 def _fp(row, kind: str) -> str:
     n = row[f"absent_{kind}"]
     return f"{100 * row[f'fp_{kind}']:.1f}% of {n:.0f}" if n else "-"
@@ -196,6 +207,13 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         f"(5th percentile {np.percentile(pres, 5):.2f}); absent frames median "
         f"{np.median(absn):.2f} (95th percentile {np.percentile(absn, 95):.2f}); the "
         f"threshold with the fewest errors on them: {best_threshold(pres, absn):.2f}.",
+        "Boxes against the GT bbox_obj, instances >= 50% visible (10th / 50th / 90th "
+        "percentile): centre error / the GT's longer side {}; size ratio {}.".format(
+            *("/".join(f"{x:.2f}" for x in v) for v in box_errors(
+                np.concatenate([r.search["boxes"][r.visib >= 0.5]
+                                for r in ev["search"].objects.values()]),
+                np.concatenate([r.search["gt_boxes"][r.visib >= 0.5]
+                                for r in ev["search"].objects.values()])).values())),
         "ms: median per frame on the development CPU (2 cores), after compilation: the "
         "search alone, Estimator.predict without boxes (search + stage 1 + both methods) and "
         "with the GT box; the paper: 130 ms for the search (60 with its parallel trick) on a "
