@@ -66,3 +66,19 @@ def test_without_tensorboardx_it_warns_once_and_writes_the_log(tmp_path, monkeyp
             w.write_scalars(1, {"loss": 1.0})
     assert caught == []  # once per process
     assert event_files(tmp_path) == [] and _log(tmp_path) == [{"step": 1, "loss": 1.0}]
+
+
+def test_event_files_sort_in_the_order_they_were_made(tmp_path, monkeypatch):
+    # TensorBoard reads a folder's event files in name order: the 10th file of a process
+    # must sort after the 9th even within one second (a resumed run's purge applies then)
+    import itertools
+
+    pytest.importorskip("tensorboardX")
+    monkeypatch.setattr(writer, "_files", itertools.count(9))
+    made = []
+    for step in (0, 20):
+        w = writer._summary_writer(tmp_path, step)
+        w.add_scalar("x", 1.0, step + 1)
+        w.close()
+        made.append(max(event_files(tmp_path), key=lambda p: p.stat().st_mtime_ns))
+    assert event_files(tmp_path) == made and made[0] != made[1]

@@ -95,17 +95,20 @@ def load_frames(root, split: str, input_stride: int):
 class DetectorTask:
     def __init__(self, config):
         dc = config.get("detector")
-        if dc is None or not dc.dataset:
-            raise ConfigError("config.detector.dataset: the task needs a BOP dataset")
-        if not dc.obj_ids:
-            raise ConfigError("config.detector.obj_ids: name the objects to detect (the "
-                              "net's output channels, in that order)")
+        if dc is None:
+            raise ConfigError("config.detector: the detector task needs its section "
+                              "(detector_defaults)")
         self.dc = dc
         self.obj_ids = tuple(int(o) for o in dc.obj_ids)
         self.net = from_config(dc)
 
     def prepare(self, config, workdir):
         dc = self.dc
+        if not dc.dataset:
+            raise ConfigError("config.detector.dataset: the task needs a BOP dataset")
+        if not dc.obj_ids:
+            raise ConfigError("config.detector.obj_ids: name the objects to detect (the "
+                              "net's output channels, in that order)")
         info = bop.load_models_info(f"{dc.dataset}/models/models_info.json")
         unknown = sorted(set(self.obj_ids) - set(info))
         if unknown:

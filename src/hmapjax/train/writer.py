@@ -48,9 +48,11 @@ def _summary_writer(workdir: Path, start_step: int):
                           stacklevel=3)
         return None
     # tensorboardX names the file by the second and opens it with 'wb': a run resumed within
-    # the same second would empty its predecessor's file, so the name also gets pid and count
+    # the same second would empty its predecessor's file, so the name also gets pid and count;
+    # the count zero-padded, as TensorBoard reads a folder's files in name order (".10"
+    # sorted before ".9" put a resumed run's file first: found by the CI's test_writer)
     return SummaryWriter(logdir=str(workdir), purge_step=start_step + 1, flush_secs=10,
-                         filename_suffix=f".{os.getpid()}.{next(_files)}")
+                         filename_suffix=f".{os.getpid()}.{next(_files):06d}")
 
 
 def _flat_numbers(scalars: dict, prefix: str = ""):
