@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hmapjax import metrics
 from hmapjax.models import detector as dm
 from hmapjax.pipeline import search
 
@@ -205,7 +206,8 @@ def test_detector_batches_move_the_boxes_with_the_pixels():
             cover = ((xs * 4 + 1.5 >= sx - 4) & (xs * 4 + 1.5 <= sx + sw + 4)
                      & (ys * 4 + 1.5 >= sy - 4) & (ys * 4 + 1.5 <= sy + sh + 4))
             box = bx[i, 0, 0]
-            if search._iou(np.asarray(box) + [-8, -8, 16, 16], np.asarray([sx, sy, sw, sh])) > 0:
+            grown = np.asarray(box) + [-8, -8, 16, 16]
+            if metrics.box_iou(grown, np.asarray([sx, sy, sw, sh])) > 0:
                 continue  # the sprite landed on the square: its bbox is not the square's
             square = _white_bbox(np.where(cover[..., None], 0.0, both))
             np.testing.assert_allclose(square[:2], box[:2], atol=6.0)

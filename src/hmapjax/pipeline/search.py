@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hmapjax import metrics
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window
 from hmapjax.models.detector import decode, downscale
 from hmapjax.models.hourglass import merged_window_maps
@@ -75,23 +76,17 @@ def present(score: float, config: SearchConfig) -> bool:
 
 def nms(boxes, scores, iou: float, k: int):
     """Greedy non-maximum suppression: the indices (<= k) of boxes (n,4) xywh kept, best
-    score first, each overlapping no better kept box by more than `iou`."""
-    order = np.argsort(-np.asarray(scores), kind="stable")
+    score first, each overlapping no better kept box by more than `iou` (metrics.box_iou,
+    every pair at once)."""
+    b = np.asarray(boxes, np.float32)
+    overlap = np.asarray(metrics.box_iou(b[:, None], b[None]))
     keep = []
-    for i in order:
-        if all(_iou(boxes[i], boxes[j]) <= iou for j in keep):
+    for i in np.argsort(-np.asarray(scores), kind="stable"):
+        if all(overlap[i, j] <= iou for j in keep):
             keep.append(int(i))
         if len(keep) == k:
             break
     return keep
-
-
-def _iou(a, b) -> float:
-    lo = np.maximum(a[:2], b[:2])
-    hi = np.minimum(a[:2] + a[2:], b[:2] + b[2:])
-    inter = float(np.prod(np.maximum(hi - lo, 0.0)))
-    union = float(np.prod(a[2:]) + np.prod(b[2:])) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def square(centre, side):
