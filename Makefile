@@ -16,10 +16,14 @@ $(STAMP): pyproject.toml
 test: setup
 	$(PY) -m pytest -n 2 --dist loadfile
 
+# make demo MODELS=path/to/models [OBJ=id]: the same demo on your meshes (a BOP models/
+# folder, e.g. made with `hmapjax import-mesh`), in runs/demo-<its dataset's name>
+MODELS ?=
+OBJ ?=
 DEMO := runs/demo
 
 demo: setup
-	$(PY) experiments/demo.py --out $(DEMO)
+	$(PY) experiments/demo.py $(if $(MODELS),--models $(MODELS),--out $(DEMO)) $(if $(OBJ),--obj-id $(OBJ))
 
 bench: setup
 	$(PY) benchmarks/bench_dlt.py --scaling

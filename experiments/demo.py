@@ -1,6 +1,7 @@
 """`make demo`: the whole DeepHMap++ pipeline from nothing, on synthetic data, on a CPU.
 
     python experiments/demo.py [--out runs/demo] [--quick]
+    python experiments/demo.py --models DIR [--obj-id N]   # make demo MODELS=DIR [OBJ=N]
 
 1. generates the `lmo-tiny` preset (LM-O-like occluded scenes, 5 objects; synthetic, not
    LineMOD) with DEMO_FRAMES frames per scene (a test split large enough that one window
@@ -26,6 +27,11 @@
    (pipeline/search.py: the zoo's detector) instead of the GT boxes, both modes' accuracies
    of DeepHMap and DeepHMap++ side by side with the search's recall and time per frame
    (experiments/detection.py's table, its absent frames clutter alone).
+
+With --models (a user's BOP models/ folder, e.g. from `hmapjax import-mesh`), step 1 renders
+the scenes with those meshes (the first five by id; camera distances scaled to their size,
+synth/scenes.py:distance_scale), steps 2-5 train and score object --obj-id, and steps 6-7
+are skipped (the zoo knows only the procedural objects).
 
 Finished stages are reused (a stage whose last checkpoint exists is not retrained; a
 killed one resumes). --quick runs each stage's `test` config (a few steps) on a few
@@ -92,15 +98,15 @@ def _train(spec, overrides, workdir: Path, log, quick=False):
     log(f"  {workdir}: {config.steps} steps in {time.perf_counter() - t0:.0f} s")
 
 
-def stage_table(out: Path, stage1: Path) -> str:
+def stage_table(out: Path, stage1: Path, obj_id: int = OBJ_ID) -> str:
     """Each learned stage scored on held-out data, from the runs' last evaluations: stage
     1 and the PG on the val split's oracle windows (windows like the test ones), CorrNet
     on synthetic pools."""
     from hmapjax import runs
 
     s1, pg, cc, free = (runs.last_eval(w) for w in (
-        stage1, out / "grouping", out / "corrnet" / f"obj_{OBJ_ID:06d}",
-        out / "corrnet_nocc" / f"obj_{OBJ_ID:06d}"))
+        stage1, out / "grouping", out / "corrnet" / f"obj_{obj_id:06d}",
+        out / "corrnet_nocc" / f"obj_{obj_id:06d}"))
 
     def val(ev, key, fmt):
         return "n/a" if ev.get(key) is None else fmt.format(ev[key])
@@ -123,11 +129,42 @@ def stage_table(out: Path, stage1: Path) -> str:
     return "\n".join(rows)
 
 
-def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) -> dict:
+def demo_object(models_dir, obj_id: int | None) -> int:
+    """The object the demo trains: obj_id (default OBJ_ID, or with models_dir its first
+    model's), checked to be one the preset places (lmo-tiny takes the first five models by
+    id); a DemoError names the folder and the ids it could take."""
+    from hmapjax import bop
+    from hmapjax.synth.presets import get_preset
+
+    if models_dir is None:
+        ids = list(range(1, get_preset("lmo-tiny").n_objects + 1))
+        where = "the procedural library's lmo-tiny"
+    else:
+        ids = sorted(bop.load_models_info(Path(models_dir) / "models_info.json"))
+        ids = ids[: get_preset("lmo-tiny").n_objects]
+        where = f"{models_dir} (lmo-tiny places its first {len(ids)} models by id)"
+    obj_id = (OBJ_ID if models_dir is None else ids[0]) if obj_id is None else obj_id
+    if obj_id not in ids:
+        raise DemoError(f"--obj-id {obj_id}: not an object of {where}; choose one of "
+                        f"{', '.join(map(str, ids))}")
+    return obj_id
+
+
+class DemoError(ValueError):
+    """Bad demo arguments (the message names the value)."""
+
+
+def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None,
+        models=None, obj_id: int | None = None) -> dict:
     """Every step of the module docstring; returns the evaluation summary. dataset: an
     existing lmo-tiny-like BOP folder (with train, val and test) to use instead of
     generating OUT/lmo-tiny. stage1_steps: stage 1's steps instead of heatmap.py:demo's
-    (a new OUT then: a finished run's schedule length is part of its config)."""
+    (a new OUT then: a finished run's schedule length is part of its config). models: a
+    user's BOP models/ folder (`hmapjax import-mesh` makes one) the lmo-tiny scenes are
+    rendered with (synth --models: camera distances scaled to the meshes' size), and
+    obj_id the one of them stage 1 and the CorrNets are trained for; steps 6-7 (the zoo,
+    trained on the procedural objects) are skipped then."""
+    oid = demo_object(models, obj_id)  # the module's OBJ_ID, or the user's
     from hmapjax import runs
     from hmapjax.data.heatmap_cache import read_manifest
     from hmapjax.pipeline import harness, report
@@ -141,20 +178,21 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
         data = out / "lmo-tiny"
         preset = demo_preset(quick)
         log(f"[1/7] synthetic lmo-tiny ({preset.train_frames} train, {preset.n_val} val, "
-            f"{preset.test_frames} test frames per scene) -> {data}")
-        synthesize(data, preset, seed=0)
+            f"{preset.test_frames} test frames per scene"
+            f"{f', the meshes of {models}' if models else ''}) -> {data}")
+        synthesize(data, preset, seed=0, models_dir=models)
     else:
         data = Path(dataset)
         log(f"[1/7] dataset {data}")
     times["data"] = time.perf_counter() - t_all
-    box = [f"--config.corrnet.obj_id={OBJ_ID}", f"--config.corrnet.dataset={data}"]
+    box = [f"--config.corrnet.obj_id={oid}", f"--config.corrnet.dataset={data}"]
 
-    s1 = out / "stage1" / f"obj_{OBJ_ID:06d}"
-    log(f"[2/7] stage 1 (heatmaps) of object {OBJ_ID}, scored on the val split")
+    s1 = out / "stage1" / f"obj_{oid:06d}"
+    log(f"[2/7] stage 1 (heatmaps) of object {oid}, scored on the val split")
     t = time.perf_counter()
     _train("heatmap.py:test" if quick else "heatmap.py:demo",
            [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
-            f"--config.heatmap.obj_id={OBJ_ID}", "--config.heatmap.eval_splits=('val',)",
+            f"--config.heatmap.obj_id={oid}", "--config.heatmap.eval_splits=('val',)",
             "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)"]
            # quick: crops cut from the frames only (rendering them compiles the renderer)
            + (["--config.heatmap.synthetic_fraction=0.0"] if quick else [])
@@ -184,7 +222,7 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     log("[4/7] stage 3 (CorrNet, with and without correlation constraints)")
     t = time.perf_counter()
     cn = box if quick else box + CORRNET_DEMO
-    obj = f"obj_{OBJ_ID:06d}"
+    obj = f"obj_{oid:06d}"
     _train("corrnet.py:test" if quick else "corrnet.py:cc-small", cn, out / "corrnet" / obj,
            log, quick)
     _train("corrnet.py:test" if quick else "corrnet.py:nocc-small",
@@ -205,12 +243,15 @@ def run(out, quick: bool = False, dataset=None, log=print, stage1_steps=None) ->
     log("")
     log(summary["verdict"])
     log(report.runtime_table(ev.timings_ms, ev.device))
-    stages = stage_table(out, s1)
+    stages = stage_table(out, s1, oid)
     report.write_text(dest / "stages.md", "# Each stage on its own held-out data (synthetic)"
                       "\n\n" + stages + "\n")
     log("Each stage on its own held-out data (synthetic):\n" + stages)
     times["evaluation"] = time.perf_counter() - t
-    if not quick:  # --quick: the tests' few frames; tests/test_zoo.py checks this step
+    if models is not None:
+        log("[6/7] and [7/7] the reference runs of zoo/: skipped (trained on the procedural "
+            "objects, not these meshes)")
+    elif not quick:  # --quick: the tests' few frames; tests/test_zoo.py checks this step
         log("[6/7] the reference runs of zoo/ on the same test windows")
         t = time.perf_counter()
         summary["zoo"] = zoo_table(data, out / "eval" / "zoo", log)
@@ -269,12 +310,29 @@ def detection_table(data: Path, out: Path, log=print, run_dir=None) -> Path:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", default="runs/demo")
+    ap.add_argument("--out", default=None,
+                    help="default runs/demo (with --models DIR: runs/demo-NAME, NAME the "
+                         "folder's name, or its parent's for a folder named models)")
+    ap.add_argument("--models", default=None,
+                    help="a BOP models/ folder (yours, or made by `hmapjax import-mesh`) "
+                         "to render the scenes with instead of the procedural objects")
+    ap.add_argument("--obj-id", type=int, default=None,
+                    help=f"the object to train (default {OBJ_ID}; with --models its first)")
     ap.add_argument("--quick", action="store_true", help="the test configs (seconds)")
     ap.add_argument("--stage1-steps", type=int, default=None,
                     help="stage-1 steps (default: heatmap.py:demo's DEMO_STEPS)")
     args = ap.parse_args(argv)
-    run(args.out, args.quick, stage1_steps=args.stage1_steps)
+    out = args.out or "runs/demo"
+    if args.out is None and args.models is not None:
+        m = Path(args.models).resolve()
+        out = f"runs/demo-{m.parent.name if m.name == 'models' else m.name}"
+    try:
+        demo_object(args.models, args.obj_id)
+    except (DemoError, OSError, ValueError) as e:
+        print(f"demo: error: {e}", file=sys.stderr)
+        return 2
+    run(out, args.quick, stage1_steps=args.stage1_steps, models=args.models,
+        obj_id=args.obj_id)
     return 0
 
 

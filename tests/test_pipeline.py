@@ -563,3 +563,26 @@ def test_predict_writes_poses_csv_and_overlays_and_names_bad_input(demo_run, lmo
         capsys.readouterr()
         assert cli.main(base + args) == 2, args
         assert msg in capsys.readouterr().err, (args, msg)
+
+
+def test_demo_on_user_meshes_checks_the_object_id(tmp_path, capsys):
+    """make demo MODELS=DIR OBJ=N: the object must be one lmo-tiny places (the first five
+    models by id), named in the error with the ids it could take; nothing is written."""
+    from hmapjax.bop.types import ModelInfo
+    from hmapjax.bop.write import write_models_info
+
+    demo = _demo_module()
+    models = tmp_path / "mine" / "models"
+    models.mkdir(parents=True)
+    write_models_info(models / "models_info.json", {
+        i: ModelInfo(obj_id=i, mins=np.full(3, -20.0), sizes=np.full(3, 40.0), diameter=69.3)
+        for i in (3, 7, 9, 11, 12, 20)})
+    assert demo.demo_object(None, None) == demo.OBJ_ID
+    assert demo.demo_object(models, None) == 3
+    assert demo.demo_object(models, 12) == 12
+    with pytest.raises(demo.DemoError, match=r"--obj-id 20: .*first 5 models.*3, 7, 9, 11, 12$"):
+        demo.demo_object(models, 20)
+    assert demo.main(["--models", str(models), "--obj-id", "6"]) == 2
+    assert "--obj-id 6" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists() and sorted(p.name for p in models.iterdir()) == [
+        "models_info.json"]

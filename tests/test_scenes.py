@@ -186,6 +186,44 @@ def test_synth_with_user_meshes_imported_by_the_cli(tmp_path, capsys):
     rgb = bop.load_image(bop.scene_path(out, "test", 5), 0)
     mask = bop.load_mask(bop.scene_path(out, "test", 5), 0, 0)
     assert np.median(rgb[mask][:, 0]) > np.median(rgb[mask][:, 2])  # red, as imported
+    # the camera stands farther by the meshes' mean diameter over the library's first two
+    from hmapjax.synth.objects import procedural_models
+
+    lib = procedural_models(("ape", "donut"))
+    want = np.mean([read[5].diameter, read[9].diameter]) / np.mean(
+        [m.diameter for m in lib.values()])
+    manifest = json.loads((out / scenes.MANIFEST).read_text())
+    assert manifest["distance_scale"] == pytest.approx(want, rel=1e-6) and want > 1.5
+    kept = tmp_path / "kept"
+    scenes.synthesize(kept, "lm-tiny", frames=1, models_dir=models, keep_distance=True,
+                      progress=False)
+    assert json.loads((kept / scenes.MANIFEST).read_text())["distance_scale"] == 1.0
+    t_far = bop.load_scene(bop.scene_path(out, "test", 5)).images[0].gts[0].t[2]
+    t_near = bop.load_scene(bop.scene_path(kept, "test", 5)).images[0].gts[0].t[2]
+    assert t_far == pytest.approx(want * t_near, rel=1e-4)  # the same layout, scaled
+
+
+@pytest.mark.parametrize("kind", ["lm", "lmo"])
+def test_a_layout_of_meshes_scaled_by_f_is_the_library_layout_scaled_by_f(kind):
+    """Every length of sample_frame scales with `scale`: meshes f times larger at f times
+    the distances give the same rotations, f times the translations (so the same image)."""
+    from hmapjax.bop.types import Model
+    from hmapjax.synth.objects import procedural_models
+
+    f = 2.75
+    lib = list(procedural_models(("ape", "donut", "duck")).values())  # the first three
+    big = [Model.from_mesh(m.obj_id, m.vertices * f, m.faces, m.colors) for m in lib]
+    preset = PRESETS["lm-tiny" if kind == "lm" else "lmo-tiny"]
+    K = np.asarray(scenes.LINEMOD_K)
+    assert scenes.distance_scale(big) == pytest.approx(f, rel=1e-5)
+    for seed in range(4):
+        a = scenes.sample_frame(np.random.default_rng(seed), preset, lib,
+                                0 if kind == "lm" else None, K)
+        b = scenes.sample_frame(np.random.default_rng(seed), preset, big,
+                                0 if kind == "lm" else None, K, scale=f)
+        assert a.annotated == b.annotated and (a.present == b.present).all()
+        np.testing.assert_allclose(b.R, a.R, atol=1e-9)
+        np.testing.assert_allclose(b.t[a.present], f * a.t[a.present], rtol=1e-4)
 
 
 def test_every_preset_writes_a_val_split_of_its_own(lmo_tiny, lm_tiny):

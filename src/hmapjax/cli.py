@@ -51,7 +51,7 @@ def _cmd_synth(args):
     preset = with_frames(args.preset, args.frames, train=args.train_frames,
                          val=args.val_frames, test=args.test_frames, pbr=args.pbr_frames)
     out = synthesize(args.out, preset, seed=args.seed, models_dir=args.models,
-                     overwrite=args.overwrite)
+                     overwrite=args.overwrite, keep_distance=args.keep_distance)
     print(f"wrote {out}")
     return 0
 
@@ -227,6 +227,10 @@ def build_parser():
                    "search's detector trains on; default: the preset's, none)")
     p.add_argument("--models", default=None,
                    help="a BOP models/ folder to use instead of the procedural objects")
+    p.add_argument("--keep-distance", action="store_true",
+                   help="with --models: the preset's camera distances in mm (default: "
+                   "scaled by the models' size against the procedural objects', so they "
+                   "fill the frame and pack as those do)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a dataset made with other arguments")
     p.set_defaults(fn=_cmd_synth)

@@ -142,16 +142,19 @@ class FrameLayout:
     ambient: float
 
 
-def sample_frame(rng, preset: Preset, models: list, target: int | None, K) -> FrameLayout:
+def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
+                 scale: float = 1.0) -> FrameLayout:
     """Lay out one frame. `target` is the index of the LM-like target object (None for an
-    LM-O-like frame, where every object is placed and annotated)."""
+    LM-O-like frame, where every object is placed and annotated). scale multiplies every
+    length of the preset (camera distance, look-at spread, the distractors' ring):
+    distance_scale for meshes of another size than the procedural library's."""
     M = len(models)
     az = rng.uniform(-np.pi, np.pi)
     if target is not None:
         others = [i for i in range(M) if i != target]
         n = min(len(others), int(rng.integers(preset.distractors[0], preset.distractors[1] + 1)))
         ids = [target, *rng.permutation(others)[:n].tolist()]
-        xy = _place(rng, models, ids, True, avoid_dir=az)
+        xy = _place(rng, models, ids, True, avoid_dir=az, ring=(30.0 * scale, 150.0 * scale))
         annotated = [target]
     else:
         ids = rng.permutation(M).tolist()
@@ -168,8 +171,8 @@ def sample_frame(rng, preset: Preset, models: list, target: int | None, K) -> Fr
     corners = {i: models[i].corners @ R_ow[i].T + t_ow[i] for i in annotated}
     for _ in range(50):  # keep the annotated objects inside the frame
         el = np.radians(rng.uniform(*preset.elevation))
-        dist = rng.uniform(*preset.distance)
-        aim = look + np.append(rng.normal(0.0, preset.spread, 2), 0.0)
+        dist = rng.uniform(*preset.distance) * scale
+        aim = look + np.append(rng.normal(0.0, preset.spread * scale, 2), 0.0)
         centre = aim + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
                                         np.sin(el)])
         roll = _rot_z(np.radians(rng.uniform(-preset.roll, preset.roll)))
@@ -219,13 +222,14 @@ def _render_frame(meshes, R, t, K, light, ambient, slots, present, key):
     return rgb, out["depth"], instance, out["mask_all"], out["truncated"]
 
 
-def _scene_max_edge(preset: Preset, models, K) -> float:
+def _scene_max_edge(preset: Preset, models, K, scale: float = 1.0) -> float:
     """Longest mesh edge (mm) to render scenes with: on screen at most two 8 px tiles at the
     nearest depth a preset can show (the renderer's extra-tile pool draws those whole), so
     the library's meshes (edges <= 8.5 mm) need no subdivision and a coarse user mesh gets
-    it. A 128x128 crop of the same object needs finer meshes (render.EDGE_DIVISOR)."""
+    it. A 128x128 crop of the same object needs finer meshes (render.EDGE_DIVISOR).
+    scale: sample_frame's."""
     reach = max(float(np.linalg.norm(m.vertices, axis=1).max()) for m in models)
-    z_min = max(preset.distance[0] - 2.0 * reach, 100.0)
+    z_min = max(preset.distance[0] * scale - 2.0 * reach, 100.0)
     return 2.0 * 8.0 * z_min / float(max(K[0, 0], K[1, 1]))
 
 
@@ -369,25 +373,45 @@ def _check_out_dir(out: Path, manifest: dict, overwrite: bool) -> set[str]:
     return owned
 
 
-def manifest_of(preset: Preset, seed: int, models_dir=None) -> dict:
+def manifest_of(preset: Preset, seed: int, models_dir=None, scale: float = 1.0) -> dict:
     """The MANIFEST synthesize writes for these arguments, as it reads back (tuples become
     lists); without train_pbr frames, without that key: the manifest such a dataset always
-    had, so older folders still resume."""
+    had, so older folders still resume. With models_dir it records the layout's length
+    scale (sample_frame) too."""
     args = asdict(preset)
     if not preset.pbr_frames:
         del args["pbr_frames"]
-    return json.loads(json.dumps({
-        "preset": args, "seed": int(seed),
-        "models": None if models_dir is None else str(Path(models_dir).resolve())}))
+    m = {"preset": args, "seed": int(seed),
+         "models": None if models_dir is None else str(Path(models_dir).resolve())}
+    if models_dir is not None:
+        m["distance_scale"] = float(scale)
+    return json.loads(json.dumps(m))
+
+
+def distance_scale(models: list) -> float:
+    """How much farther the camera stands for these models than for the procedural library
+    the presets were tuned on: their mean diameter over that of the library's first
+    len(models) objects (all of it for a larger set). Every length of the layout scales
+    with it, so a set of small (or large) objects fills the frame and packs like the
+    library's; at the preset's fixed distances large objects leave the frame and small ones
+    shrink to a few pixels (experiments/mesh_sets.py measures both)."""
+    from hmapjax.synth.objects import procedural_models
+
+    lib = procedural_models()
+    ref = [lib[i].diameter for i in sorted(lib)[: len(models)]]
+    return float(np.mean([m.diameter for m in models]) / np.mean(ref))
 
 
 def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = None,
-               models_dir=None, overwrite: bool = False, progress: bool = True) -> Path:
+               models_dir=None, overwrite: bool = False, progress: bool = True,
+               keep_distance: bool = False) -> Path:
     """Write a complete BOP dataset to `out` and return its path.
 
     preset: a name of PRESETS or a Preset; frames: overrides the frames per scene of every
     splits; models_dir: BOP models (models_info.json + obj_XXXXXX.ply) to use instead of the
-    procedural library. Deterministic in (preset, seed, frames, models).
+    procedural library, at the camera distances of the preset times distance_scale (the
+    preset's own, in mm, with keep_distance). Deterministic in (preset, seed, frames,
+    models).
     """
     from hmapjax.synth.objects import procedural_models
 
@@ -405,10 +429,12 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
         models = bop.load_models(models_dir)
     else:
         models = procedural_models()
-    manifest = manifest_of(p, seed, models_dir)
     ids = sorted(models)[: p.n_objects] if p.n_objects else sorted(models)
     if len(ids) < 1:
         raise SynthError(f"{models_dir}: no models")
+    scale = 1.0 if models_dir is None or keep_distance else \
+        distance_scale([models[i] for i in ids])
+    manifest = manifest_of(p, seed, models_dir, scale)
     owned = _check_out_dir(out, manifest, overwrite)
     model_list = [models[i] for i in ids]
     write_models(out / "models", {i: models[i] for i in ids})
@@ -418,7 +444,7 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
     owned |= {"camera.json", "models/models_info.json",
               *(bop.model_path(out / "models", i).relative_to(out).as_posix() for i in ids)}
     _write_record(out, owned)
-    max_edge = _scene_max_edge(p, model_list, K)
+    max_edge = _scene_max_edge(p, model_list, K, scale)
     meshes = stack_meshes([prepare_mesh(m.vertices, m.faces, m.colors, max_edge=max_edge)
                            for m in model_list])
     frame_fn = partial(_render_frame, meshes)
@@ -433,7 +459,7 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
             bar.update(n)
         else:
             images = _write_scene(final, frame_fn, p, model_list, ids, target, n, K,
-                                  (seed, split_i, scene_id), bar)
+                                  (seed, split_i, scene_id), bar, scale)
         owned |= _files(final, out)
         _write_record(out, owned)
         if split == "test":
@@ -444,7 +470,8 @@ def synthesize(out, preset: str | Preset, seed: int = 0, frames: int | None = No
     return out
 
 
-def _write_scene(final: Path, frame_fn, p, model_list, ids, target, n, K, seed, bar):
+def _write_scene(final: Path, frame_fn, p, model_list, ids, target, n, K, seed, bar,
+                 scale: float = 1.0):
     tmp = final.parent / f".{final.name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -452,7 +479,7 @@ def _write_scene(final: Path, frame_fn, p, model_list, ids, target, n, K, seed, 
     Kj = jnp.asarray(K, jnp.float32)
     for im_id in range(n):
         rng = np.random.default_rng([*seed, im_id])
-        lay = sample_frame(rng, p, model_list, target, K)
+        lay = sample_frame(rng, p, model_list, target, K, scale)
         key = jax.random.PRNGKey(int(rng.integers(2**31)))
         slots = _slots(lay.present, _n_slots(p, len(model_list)))
         rgb, depth, inst, mask_all, truncated = jax.device_get(frame_fn(
