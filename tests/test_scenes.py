@@ -373,3 +373,34 @@ def test_synth_refuses_an_out_that_holds_its_input_models(lm_tiny, tmp_path, cap
                      "--out", str(tmp_path / "new")]) == 2
     assert "models_info.json" in capsys.readouterr().err
     assert not (tmp_path / "new").exists()
+
+
+def test_a_video_scene_is_one_layout_along_a_smooth_camera_path():
+    """lmo-video-tiny: every frame of a scene shows the same static layout (the objects'
+    poses relative to one another do not change), frame 0 is the still frame of the scene's
+    seed, and consecutive cameras differ by about `motion` degrees."""
+    from hmapjax.synth.objects import procedural_models
+
+    def rotation_angle_np(R):  # closed form: the trace of a rotation is 1 + 2 cos(angle)
+        return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+    p = PRESETS["lmo-video-tiny"]
+    models = list(procedural_models(("ape", "donut", "duck", "mug", "bottle")).values())
+    K = np.asarray(scenes.LINEMOD_K)
+    lays = [scenes.sample_frame(np.random.default_rng([0, 1, 2, 0]), p, models, None, K,
+                                frame=f) for f in range(12)]
+    still = scenes.sample_frame(np.random.default_rng([0, 1, 2, 0]), p, models, None, K)
+    np.testing.assert_allclose(lays[0].R, still.R, atol=1e-12)
+    np.testing.assert_allclose(lays[0].t, still.t, atol=1e-9)
+    for lay in lays[1:]:
+        assert lay.annotated == lays[0].annotated
+        for i in range(1, 5):  # object i in object 0's frame: the same in every frame
+            rel = lay.R[0].T @ lay.R[i]
+            np.testing.assert_allclose(rel, lays[0].R[0].T @ lays[0].R[i], atol=1e-9)
+            np.testing.assert_allclose(lay.R[0].T @ (lay.t[i] - lay.t[0]),
+                                       lays[0].R[0].T @ (lays[0].t[i] - lays[0].t[0]),
+                                       atol=1e-6)
+    steps = [rotation_angle_np(a.R[0].T @ b.R[0]) for a, b in zip(lays, lays[1:], strict=False)]
+    assert all(0.5 * p.motion < np.degrees(s) < 3.0 * p.motion for s in steps), steps
+    assert scenes.manifest_of(p, 0)["preset"]["motion"] == p.motion
+    assert "motion" not in scenes.manifest_of(PRESETS["lmo-tiny"], 0)["preset"]

@@ -27,6 +27,9 @@ class Preset:
     for none: LM-O-like frames, every object placed and annotated, a scene of its own.
     The search's detector trains on it: an LM-like train frame leaves its distractors
     unannotated, so a detector of every object would learn them as background.
+    motion: degrees of camera azimuth per frame; > 0 makes each LM-O-like test and val
+    scene a video (one layout, consecutive im_ids along a smooth camera path,
+    scenes.orbit), what tracking is measured on; 0: independent frames.
     """
 
     name: str
@@ -41,6 +44,7 @@ class Preset:
     spread: float = 40.0
     val_frames: int | None = None
     pbr_frames: int = 0
+    motion: float = 0.0
 
     @property
     def n_val(self) -> int:
@@ -60,6 +64,10 @@ PRESETS = {
     "lmo-tiny": Preset("lmo-tiny", "lmo", 5, train_frames=1, test_frames=6,
                        elevation=(5.0, 35.0), distance=(700.0, 1000.0), distractors=(1, 2),
                        val_frames=2),
+    # tracking (pipeline/tracking.py): lmo-tiny's objects, each test and val scene a video
+    "lmo-video-tiny": Preset("lmo-video-tiny", "lmo", 5, train_frames=1, test_frames=60,
+                             elevation=(10.0, 30.0), distance=(700.0, 1000.0),
+                             distractors=(1, 2), val_frames=30, motion=1.5),
 }
 LMO_SCENE_ID = 2  # Occluded LineMOD is LineMOD's scene 2 (the benchvise sequence)
 PBR_SCENE_ID = 0  # train_pbr's one scene (LM-like scenes are numbered by obj_id, from 1)

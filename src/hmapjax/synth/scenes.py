@@ -143,11 +143,13 @@ class FrameLayout:
 
 
 def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
-                 scale: float = 1.0) -> FrameLayout:
+                 scale: float = 1.0, frame: int | None = None) -> FrameLayout:
     """Lay out one frame. `target` is the index of the LM-like target object (None for an
     LM-O-like frame, where every object is placed and annotated). scale multiplies every
     length of the preset (camera distance, look-at spread, the distractors' ring):
-    distance_scale for meshes of another size than the procedural library's."""
+    distance_scale for meshes of another size than the procedural library's. frame: the
+    index of a video frame (preset.motion > 0; rng then seeded per scene, not per frame,
+    so every frame has the scene's layout): the camera of frame 0 moved along `orbit`."""
     M = len(models)
     az = rng.uniform(-np.pi, np.pi)
     if target is not None:
@@ -183,6 +185,8 @@ def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
                for u, v in uv):
             break
         az = az + rng.normal(0.0, 0.3)
+    if frame is not None:  # a video: the scene's camera carried along its orbit
+        R_wc, t_wc = orbit(aim, dist, el, az, roll, preset.motion, frame)
     R = np.tile(np.eye(3), (M, 1, 1))
     t = np.tile([0.0, 0.0, 1e5], (M, 1))
     present = np.zeros(M, bool)
@@ -191,6 +195,26 @@ def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
     light = rng.normal(0.0, 1.0, 3) + np.array([0.0, -1.0, -1.5])  # from above, camera side
     return FrameLayout(R, t, present, annotated, light / np.linalg.norm(light),
                        float(rng.uniform(0.3, 0.6)))
+
+
+ORBIT_PERIOD = 90.0
+"""Frames per period of a video camera's elevation and distance oscillation."""
+
+
+def orbit(aim, dist: float, el: float, az: float, roll, motion: float, frame: int):
+    """(R_wc, t_wc) of video frame `frame`: the camera of frame 0 (look-at point aim,
+    distance, elevation and azimuth in rad, roll matrix) turned `motion` degrees of azimuth
+    per frame around the aim, its elevation swinging +-motion*4 degrees and its distance
+    +-10% over ORBIT_PERIOD frames: a smooth hand-held-like path. The objects may leave the
+    frame (what a tracker must notice)."""
+    w = 2.0 * np.pi * frame / ORBIT_PERIOD
+    a = az + np.radians(motion) * frame
+    e = float(np.clip(el + np.radians(4.0 * motion) * np.sin(w), np.radians(2.0),
+                      np.radians(85.0)))
+    d = dist * (1.0 + 0.1 * np.sin(0.5 * w))
+    centre = aim + d * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    R_wc = roll @ _look_at(centre, aim)
+    return R_wc, -R_wc @ centre
 
 
 def _project(x, K):
@@ -379,8 +403,9 @@ def manifest_of(preset: Preset, seed: int, models_dir=None, scale: float = 1.0) 
     had, so older folders still resume. With models_dir it records the layout's length
     scale (sample_frame) too."""
     args = asdict(preset)
-    if not preset.pbr_frames:
-        del args["pbr_frames"]
+    for k in ("pbr_frames", "motion"):  # absent at their default: the older manifests
+        if not args[k]:
+            del args[k]
     m = {"preset": args, "seed": int(seed),
          "models": None if models_dir is None else str(Path(models_dir).resolve())}
     if models_dir is not None:
@@ -477,10 +502,13 @@ def _write_scene(final: Path, frame_fn, p, model_list, ids, target, n, K, seed, 
     tmp.mkdir(parents=True)
     images = {}
     Kj = jnp.asarray(K, jnp.float32)
+    video = bool(p.motion) and target is None  # LM-O-like scenes become videos
     for im_id in range(n):
-        rng = np.random.default_rng([*seed, im_id])
-        lay = sample_frame(rng, p, model_list, target, K, scale)
+        rng = np.random.default_rng([*seed, 0 if video else im_id])
+        lay = sample_frame(rng, p, model_list, target, K, scale, im_id if video else None)
         key = jax.random.PRNGKey(int(rng.integers(2**31)))
+        if video:  # the sensor noise of each frame its own
+            key = jax.random.fold_in(key, im_id)
         slots = _slots(lay.present, _n_slots(p, len(model_list)))
         rgb, depth, inst, mask_all, truncated = jax.device_get(frame_fn(
             jnp.asarray(lay.R[slots], jnp.float32), jnp.asarray(lay.t[slots], jnp.float32), Kj,
