@@ -113,6 +113,16 @@ def box_errors(boxes, gt_boxes) -> dict:
             "size_ratio": np.percentile(ratio, [10, 50, 90])}
 
 
+def _searcher(est) -> str:
+    """Which search the run has, for the notes."""
+    if est.detector is None:
+        return "stage 1 alone"
+    if est.refiner is not None and est.search_config.refine:
+        return (f"the detector, its boxes moved by {est.search_config.refine} pass"
+                f"{'es' if est.search_config.refine > 1 else ''} of the box refiner")
+    return "the detector"
+
+
 def _fp(row, kind: str) -> str:
     n = row[f"absent_{kind}"]
     return f"{100 * row[f'fp_{kind}']:.1f}% of {n:.0f}" if n else "-"
@@ -198,9 +208,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     absn = np.asarray(absent_all if absent_all else [np.nan])
     notes = [
         f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
-        f"{'the detector' if est.detector is not None else 'stage 1 alone'} "
-        f"(pipeline/search.py), absent threshold {thr:g}. Poses: the same instances in "
-        "both modes; an instance the search calls absent is a failure.",
+        f"{_searcher(est)} (pipeline/search.py), absent threshold {thr:g}. Poses: the same "
+        "instances in both modes; an instance the search calls absent is a failure.",
         "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
         + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
         f"Scores: present instances (>= 50% visible) median {np.median(pres):.2f} "

@@ -30,8 +30,15 @@ from zoo_eval import zoo_runs as zoo_exp
 
 PRESET = "lmo-video-tiny"
 METHODS = ("deephmap", "deephmappp")
-SCORES = (0.2, 0.3, 0.4)
-"""min_score values tried on val (TrackConfig.min_score)."""
+def variants(split: str) -> dict:
+    """{name: TrackConfig}: on val the min_score values tried and the tracker without the
+    box refiner; on test the chosen one (TrackConfig's defaults)."""
+    from hmapjax.pipeline.tracking import TrackConfig
+
+    if split == SPLIT:
+        return {"default": TrackConfig()}
+    return {**{f"min score {s:g}": TrackConfig(min_score=s) for s in (0.2, 0.3, 0.4)},
+            "no refiner": TrackConfig(refine=False)}
 COMMAND = "python experiments/tracking.py"
 
 
@@ -95,7 +102,7 @@ def per_frame(est, frames, K, obj_id: int) -> dict:
 
 
 def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: Path = OUT,
-        min_scores=None, log=print) -> Path:
+        configs: dict | None = None, log=print) -> Path:
     import matplotlib.pyplot as plt
 
     from hmapjax import bop
@@ -107,8 +114,7 @@ def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: 
     est = Estimator.from_run(run_dir, models_info=bop.load_models_info(
         data / "models" / "models_info.json"))
     models = bop.load_models(data / "models")
-    min_scores = list(min_scores or ([tracking.TrackConfig().min_score] if split == SPLIT
-                                     else SCORES))
+    configs = configs or variants(split)
     rows, pooled = [], {}
     for frames, K, gts in sequences(data, split):
         for o in sorted(gts):
@@ -117,11 +123,10 @@ def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: 
             pts = models[o].vertices[:: max(1, len(models[o].vertices) // 500)]
             base = per_frame(est, frames, K, o)
             b, keep = _scores(base, gts[o], models[o], K)
-            for thr in min_scores:
-                tr = tracking.track(est, frames, K, o, pts,
-                                    tracking.TrackConfig(min_score=thr), methods=list(METHODS))
+            for thr, cfg in configs.items():
+                tr = tracking.track(est, frames, K, o, pts, cfg, methods=list(METHODS))
                 t, _ = _scores(tr, gts[o], models[o], K)
-                row = {"obj_id": o, "min_score": thr, "frames": len(frames),
+                row = {"obj_id": o, "tracker": thr, "frames": len(frames),
                        "scored": len(keep), "redetected": float(tr["redetected"][1:].mean()),
                        "ms_detect": float(np.median(base["ms"][1:])),
                        "ms_track": float(np.median(tr["ms"][1:]))}
@@ -132,41 +137,42 @@ def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: 
                     a.append(b[k])
                     c.append(t[k])
                 rows.append(row)
-                log(f"object {o}, min_score {thr}: " + ", ".join(
+                log(f"object {o}, {thr}: " + ", ".join(
                     f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                     for k, v in row.items() if k != "obj_id"))
-    head = ["object", "min score", "frames scored", "re-detected", "ms detect / track",
+    head = ["object", "tracker", "frames scored", "re-detected", "ms detect / track",
             "DeepHMap 2D 5 px detect / track", "DeepHMap++ 2D 5 px detect / track",
             "DeepHMap ADD(-S) detect / track", "DeepHMap++ ADD(-S) detect / track"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     means = []
-    for thr in min_scores:
-        sub = [r for r in rows if r["min_score"] == thr]
+    for thr in configs:
+        sub = [r for r in rows if r["tracker"] == thr]
         mean = {k: float(np.mean([r[k] for r in sub])) for k in sub[0]
-                if k not in ("obj_id", "min_score")}
-        means.append({"obj_id": "mean", "min_score": thr, **mean})
+                if k not in ("obj_id", "tracker")}
+        means.append({"obj_id": "mean", "tracker": thr, **mean})
     for r in rows + means:
-        cells = [str(r["obj_id"]), f"{r['min_score']:g}", f"{r['scored']:.0f}",
+        cells = [str(r["obj_id"]), r["tracker"], f"{r['scored']:.0f}",
                  f"{100 * r['redetected']:.0f}%", f"{r['ms_detect']:.0f} / {r['ms_track']:.0f}"]
         for m, k in ((m, k) for k in ("proj2d_5px", "add_0.1d") for m in METHODS):
             cells.append(f"{100 * r[f'{m}_{k}_detect']:.1f}% / {100 * r[f'{m}_{k}_track']:.1f}%")
         lines.append("| " + " | ".join(cells) + " |")
     notes = [f"{PRESET} **{split}** (synthetic, LM-O-like videos), run {Path(run_dir).name}: "
              "per-frame detection (the search in every frame) against tracking "
-             "(pipeline/tracking.py, DeepHMap's pose carried), the same frames; ms: median "
+             "(pipeline/tracking.py, DeepHMap's pose carried; " + "; ".join(
+                 f"{k}: {v}" for k, v in configs.items()) + "), the same frames; ms: median "
              "per frame on the development CPU (2 cores) after the first.",
              "Tracking - detection over every scored frame of every object, points with 95% "
              "paired-bootstrap intervals: " + "; ".join(
-                 f"min score {thr:g} {m} {k} "
+                 f"{thr}: {m} {k} "
                  f"{ci_text(paired_bootstrap(np.concatenate(a), np.concatenate(c)))}"
                  for (thr, (m, k)), (a, c) in pooled.items()) + "."]
     fig, ax = plt.subplots(figsize=(7, 3.6))
-    for k, thr in enumerate(min_scores):
-        sub = [r for r in rows if r["min_score"] == thr]
-        x = np.arange(len(sub)) + 0.8 * k / len(min_scores)
-        ax.bar(x, [100 * r["deephmap_proj2d_5px_track"] for r in sub], 0.8 / len(min_scores),
-               label=f"tracking, min score {thr:g}")
-    sub = [r for r in rows if r["min_score"] == min_scores[0]]
+    for k, thr in enumerate(configs):
+        sub = [r for r in rows if r["tracker"] == thr]
+        x = np.arange(len(sub)) + 0.8 * k / len(configs)
+        ax.bar(x, [100 * r["deephmap_proj2d_5px_track"] for r in sub], 0.8 / len(configs),
+               label=f"tracking, {thr}")
+    sub = [r for r in rows if r["tracker"] == next(iter(configs))]
     ax.plot(np.arange(len(sub)) + 0.3, [100 * r["deephmap_proj2d_5px_detect"] for r in sub],
             "k_", ms=20, mew=2, label="per-frame detection")
     ax.set_xticks(np.arange(len(sub)) + 0.3, [f"object {r['obj_id']}" for r in sub])

@@ -1,9 +1,9 @@
 """The reference runs shipped in zoo/: every stage of every object of lm-tiny and lmo-tiny,
 trained well past `make demo`'s budget, then exported as parameters only.
 
-    python experiments/zoo.py train [--part stage1|corrnet|detector|all]   # resumable
+    python experiments/zoo.py train [--part stage1|corrnet|detector|refiner|all]  # resumable
     python experiments/zoo.py export                              # -> zoo/lmo-tiny (+ manifest)
-    python experiments/zoo.py export --part detector              # add the detector alone
+    python experiments/zoo.py export --part detector|refiner      # add that stage alone
     python experiments/zoo.py report                              # -> docs/zoo_runs.md
 
 What is trained (in WORK, default runs/zoo-work; every stage resumes where a kill left it):
@@ -23,7 +23,9 @@ What is trained (in WORK, default runs/zoo-work; every stage resumes where a kil
 - CorrNet and CorrNet w/o CC (experiments/corrnet.py:cc-small / nocc-small) per object box,
   CORRNET_STEPS steps each;
 - the search's detector (experiments/detector.py:fast) of all five objects on lmo-tiny's
-  train frames with rendered sprites pasted in, scored on its val frames.
+  train frames with rendered sprites pasted in, scored on its val frames;
+- the search's box refiner (experiments/refiner.py:fast) of all five objects on the
+  windows of lmo-tiny's train_pbr and train instances, scored on its val instances.
 """
 
 from __future__ import annotations
@@ -147,11 +149,14 @@ def train_corrnets(work: Path, data: Path, log=print):
                    _train, spec, box, wd, log)
 
 
-def train_detector(work: Path, data: Path, log=print):
-    over = [f"--config.detector.dataset={data}",
-            f"--config.detector.obj_ids={tuple(OBJ_IDS)}"]
-    _timed(work / "times", "detector", _train, "detector.py:fast", over,
-           work / "run" / "detector", log)
+SEARCH_STAGES = ("detector", "refiner")
+"""The search's stages: one net of every object each, its config experiments/<name>.py:fast,
+its workdir WORK/run/<name>, its section config.<name> (dataset, obj_ids)."""
+
+
+def train_search_stage(work: Path, data: Path, name: str, log=print):
+    over = [f"--config.{name}.dataset={data}", f"--config.{name}.obj_ids={tuple(OBJ_IDS)}"]
+    _timed(work / "times", name, _train, f"{name}.py:fast", over, work / "run" / name, log)
 
 
 def _git_commit() -> str:
@@ -183,15 +188,16 @@ DATA = {"preset": "lmo-tiny", "seed": 0, "frames": DEMO_FRAMES, "pbr_frames": PB
         "note": "synthetic (hmapjax synth), not LineMOD"}
 
 
-def export_detector(work: Path, dest: Path, log=print) -> Path:
-    """WORK/run/detector added to the zoo run dest (zoo.add_stage: the other stages and
-    their verify numbers as they are), its entry with the commit that trained it."""
+def export_search_stage(work: Path, dest: Path, name: str, log=print) -> Path:
+    """WORK/run/<name> (a SEARCH_STAGES stage) added to the zoo run dest (zoo.add_stage:
+    the other stages and their verify numbers as they are), its entry with the commit that
+    trained it."""
     from hmapjax import zoo
 
     def extra(rel, wd):
         return {**_train_s(work, rel, wd), "commit": _git_commit()}
 
-    return zoo.add_stage(dest, work / "run" / "detector", "detector", extra, log,
+    return zoo.add_stage(dest, work / "run" / name, name, extra, log,
                          relative_to=REPO, info={"data": DATA})
 
 
@@ -235,7 +241,11 @@ def report(run_dir: Path, dest: Path) -> str:
                         ("nocc/corrnet_proj2d_5px", "on free pools {:.1%}"),
                         ("nocc/ransac_proj2d_5px", "RANSAC {:.1%}")],
             "detector": [("recall", "val recall (IoU >= 0.5) {:.1%}"),
-                         ("median_iou", "median IoU {:.2f}")]}
+                         ("median_iou", "median IoU {:.2f}")],
+            "refiner": [("centre_err_before", "val window centre error {:.3f}"),
+                        ("centre_err_after", "-> {:.3f} of the side"),
+                        ("log_scale_err_before", "log-scale error {:.3f}"),
+                        ("log_scale_err_after", "-> {:.3f}")]}
     lines = [f"# zoo/{m['name']}: the reference runs (generated)", "",
              "```bash", "python experiments/zoo.py report   # this file, from the manifest",
              "```", "",
@@ -272,15 +282,18 @@ def report(run_dir: Path, dest: Path) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("cmd", choices=("train", "export", "report"))
-    ap.add_argument("--part", choices=("stage1", "corrnet", "detector", "all"), default="all")
+    ap.add_argument("--part", choices=("stage1", "corrnet", *SEARCH_STAGES, "all"),
+                    default="all")
     ap.add_argument("--work", type=Path, default=WORK)
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     from hmapjax.zoo import ROOT
 
     if args.cmd == "export":
-        fn = export_detector if args.part == "detector" else export
-        print(f"wrote {fn(args.work, ROOT / NAME)}")
+        if args.part in SEARCH_STAGES:
+            print(f"wrote {export_search_stage(args.work, ROOT / NAME, args.part)}")
+        else:
+            print(f"wrote {export(args.work, ROOT / NAME)}")
         return 0
     if args.cmd == "report":
         print(report(ROOT / NAME, REPO / "docs" / "zoo_runs.md"))
@@ -295,8 +308,9 @@ def main(argv=None):
             raise SystemExit(f"{lmo}/models is missing: run --part stage1 (or all) first")
         dataset(args.work, "lm-tiny")
         train_corrnets(args.work, lmo)
-    if args.part in ("detector", "all"):
-        train_detector(args.work, lmo)
+    for name in SEARCH_STAGES:
+        if args.part in (name, "all"):
+            train_search_stage(args.work, lmo, name)
     return 0
 
 

@@ -234,10 +234,14 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
                                                                               zoo_estimator):
     # issue 19: objects rendered at known poses (the fixture's val and test frames, none a
     # training frame) are found with IoU >= 0.5; frames of clutter alone get the absent score
+    import dataclasses
+
     from hmapjax import bop, metrics
     from hmapjax.synth.backgrounds import background
 
-    est = zoo_estimator
+    # the detector's own boxes (the refiner's are tests/test_refiner.py's)
+    est = dataclasses.replace(zoo_estimator, search_config=dataclasses.replace(
+        zoo_estimator.search_config, refine=0))
     assert est.detector is not None and sorted(est.detector_channels) == [1, 2, 3, 4, 5]
     found, missed = 0, []
     for split in ("val", "test"):

@@ -52,6 +52,10 @@ class _Scripted:
         self.calls = []
         self.search_config = search.SearchConfig()
 
+    def refine_box(self, image, obj_id, box):
+        self.calls.append("refine")
+        return np.asarray(box, np.float64)
+
     def search_window(self, image, K, obj_id):
         self.calls.append("search")
         return np.array([300.0, 220.0, 40.0, 40.0]), self.search_scores.pop(0)
@@ -80,9 +84,10 @@ def test_track_carries_the_pose_and_redetects_when_the_score_drops_or_it_is_abse
     # 5: tracked 0.7
     est = _Scripted([0.8, 0.1, None, 0.7], [0.9, 0.8, 0.1, 0.9])
     r = tracking.track(est, frames, K, 1, pts, tracking.TrackConfig(min_score=0.3))
-    assert est.calls == ["search", "pose@search", "pose@track", "pose@track", "search",
-                         "pose@search", "pose@track", "search", "pose@search", "search",
-                         "pose@search", "pose@track"]
+    assert est.calls == ["search", "pose@search", "refine", "pose@track", "refine",
+                         "pose@track", "search", "pose@search", "refine", "pose@track",
+                         "search", "pose@search", "search", "pose@search", "refine",
+                         "pose@track"]
     np.testing.assert_array_equal(r["redetected"], [True, False, True, True, True, False])
     np.testing.assert_array_equal(r["deephmap"]["valid"], [True, True, True, False, True,
                                                            True])

@@ -302,10 +302,11 @@ class Restored(NamedTuple):
 def _net(task: str, cfg: dict, workdir: Path):
     """The nnx module class and its config, built from the run config by the models' own
     from_config (the one place each stage's config becomes a net)."""
-    from hmapjax.models import corrnet, detector, grouping, hourglass
+    from hmapjax.models import corrnet, detector, grouping, hourglass, refiner
 
     builders = {"heatmap": (hourglass.Hourglass, hourglass.from_config),
                 "detector": (detector.Detector, detector.from_config),
+                "refiner": (refiner.Refiner, refiner.from_config),
                 "grouping": (grouping.Grouping, grouping.from_config),
                 "corrnet": (corrnet.CorrNet, corrnet.from_config)}
     if task not in builders:
@@ -325,7 +326,7 @@ def _net(task: str, cfg: dict, workdir: Path):
             f"defaults") from None
 
 
-STAGE_TASKS = ("heatmap", "grouping", "corrnet", "detector")
+STAGE_TASKS = ("heatmap", "grouping", "corrnet", "detector", "refiner")
 
 
 def restore_params(workdir, *, task: str | None = None, best: bool = False) -> Restored:
@@ -412,7 +413,7 @@ def find_stages(run_dir) -> dict:
                                  f"but its config.json trains a CorrNet of object {obj}'s box "
                                  f"(corrnet.obj_id); rename the folder or fix the config")
             found.setdefault(name, []).append(wd)
-        elif task in ("grouping", "detector"):
+        elif task in ("grouping", "detector", "refiner"):
             if task in found:
                 warnings.warn(f"{wd}: a second {task} run, ignored", stacklevel=2)
                 continue

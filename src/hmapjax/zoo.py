@@ -66,7 +66,8 @@ def export_stages(src, dest, extra=None, log=print, models_info=None,
     found = runs.find_stages(src)
     stages = [*found["stage1"].values(), *([found["grouping"]] if "grouping" in found else []),
               *found.get("corrnet", []), *found.get("corrnet_nocc", []),
-              *([found["detector"]] if "detector" in found else [])]
+              *([found["detector"]] if "detector" in found else []),
+              *([found["refiner"]] if "refiner" in found else [])]
     if dest.exists():
         shutil.rmtree(dest)
     out = {}

@@ -21,8 +21,9 @@ one is skipped with a warning).
 Windows (sec. 3.1): a given box (e.g. the GT bbox_obj in oracle mode; every report must
 say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; without a
 box, `search` finds one (pipeline/search.py, detection mode): the run's detector when it
-has one (a `detector/` workdir of task detector), else stage 1's own coarse-to-fine
-sliding-window search; `search_window` is its best box and score.
+has one (a `detector/` workdir of task detector; its boxes then moved by the box refiner
+when there is a `refiner/` workdir), else stage 1's own coarse-to-fine sliding-window
+search; `search_window` is its best box and score.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import REFERENCE_SIZE, describe
 
 STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
-               "corrnet_nocc": "corrnet", "detector": "detector"}
+               "corrnet_nocc": "corrnet", "detector": "detector", "refiner": "refiner"}
 BOX_TOL_MM = 0.01
 """A CorrNet serves an object when its box's mins and sizes equal the object's within this
 (mm): the values are copied from models_info.json, so they agree to rounding."""
@@ -80,6 +81,8 @@ class Estimator:
     boxes: dict = field(default_factory=dict)  # "corrnet" / "corrnet_nocc" -> [(wd, box)]
     detector: be.Net | None = None  # the search's detector (pipeline/search.py)
     detector_channels: dict = field(default_factory=dict)  # obj_id -> its output channel
+    refiner: be.Net | None = None  # the search's box refiner (models/refiner.py)
+    refiner_heads: dict = field(default_factory=dict)  # obj_id -> its head
     search_config: search.SearchConfig = field(default_factory=search.SearchConfig)
 
     def scales(self, obj_id: int) -> str:
@@ -91,10 +94,11 @@ class Estimator:
     @classmethod
     def from_workdirs(cls, stage1, grouping=None, corrnet=None, corrnet_nocc=None,
                       models_info=None, config: be.BackendConfig | None = None,
-                      detector=None) -> Estimator:
+                      detector=None, refiner=None) -> Estimator:
         """Restore the stages from their train workdirs. stage1: {obj_id: workdir}, or one
         workdir (its config's heatmap.obj_id); corrnet / corrnet_nocc: a workdir or a list
-        of them (one per object box); detector: the search's detector workdir.
+        of them (one per object box); detector / refiner: the search's detector and box
+        refiner workdirs.
         models_info: {obj_id: ModelInfo} of the data to run on (default: the models of each
         stage-1 run's own dataset)."""
         if not isinstance(stage1, dict):
@@ -146,8 +150,14 @@ class Estimator:
             det = be.Net.of(model, model.config)
             channels = {int(o): i for i, o in enumerate(cfg["detector"]["obj_ids"])}
             sources["detector"] = f"{detector} @ step {step}, objects {sorted(channels)}"
+        ref, heads = None, {}
+        if refiner is not None:
+            model, step, cfg = runs.restore_params(refiner, task="refiner")
+            ref = be.Net.of(model, model.config)
+            heads = {int(o): i for i, o in enumerate(cfg["refiner"]["obj_ids"])}
+            sources["refiner"] = f"{refiner} @ step {step}, objects {sorted(heads)}"
         return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
-                   _pool_config(config, pools), sources, boxes, det, channels)
+                   _pool_config(config, pools), sources, boxes, det, channels, ref, heads)
 
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
@@ -167,7 +177,7 @@ class Estimator:
                 f"'heatmap'); nothing can run without one")
         return cls.from_workdirs(found["stage1"], found.get("grouping"), found.get("corrnet"),
                                  found.get("corrnet_nocc"), models_info, config,
-                                 found.get("detector"))
+                                 found.get("detector"), found.get("refiner"))
 
     # -- what can run -----------------------------------------------------------------------
     def _has(self, name: str, obj_id: int) -> bool:
@@ -237,6 +247,9 @@ class Estimator:
         det = [o for o in obj_ids if self.detector is not None and o in self.detector_channels]
         out = search.detector_search(self.detector, img, det, self.detector_channels,
                                      self.search_config) if det else {}
+        if self.refiner is not None:
+            out = search.refine_detections(self.refiner, img, out, self.refiner_heads,
+                                           self.search_config)
         for o in obj_ids:
             if o not in out:
                 info = self.models_info[o]
@@ -244,6 +257,16 @@ class Estimator:
                 out[o] = search.stage1_search(self.stage1[o].net, img, K, diameter,
                                               self.search_config)
         return out
+
+    def refine_box(self, image, obj_id: int, box):
+        """box (bbox xywh) moved by the run's box refiner (search_config.refine passes), or
+        as it is without one (or for an object it has no head for)."""
+        if self.refiner is None or obj_id not in self.refiner_heads:
+            return np.asarray(box, np.float64)
+        d = {obj_id: search.Detections(np.asarray([box], np.float32), np.ones(1))}
+        out = search.refine_detections(self.refiner, _float_image(image), d,
+                                       self.refiner_heads, self.search_config)
+        return np.asarray(out[obj_id].boxes[0], np.float64)
 
     def search_window(self, image, K, obj_id: int):
         """The search's best box (bbox xywh) and its score (search.present: is it there)."""

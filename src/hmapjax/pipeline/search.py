@@ -6,6 +6,8 @@ windows:
 * `detector_search` (a run with a `detector/` stage, models/detector.py): the frame
   through the objectness net once for every object, its local maxima as candidates, best
   first, boxes regressed per candidate.
+  With a box refiner (a `refiner/` stage, models/refiner.py), `refine_detections` then
+  moves each candidate box by its correction of the window's centre and scale.
 * `stage1_search` (no detector; the paper's own recipe): candidate windows at the sizes
   the object has at `depths` (its diameter, the camera's focal length) on a grid of
   `stride` x the window side; coarse: each window's centre patch through stage 1 alone,
@@ -35,7 +37,8 @@ import numpy as np
 from flax import nnx
 
 from hmapjax import metrics
-from hmapjax.data.windows import DEFAULT_SCALE, crop_window
+from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
+from hmapjax.models import refiner
 from hmapjax.models.detector import decode, downscale
 from hmapjax.models.hourglass import merged_window_maps
 from hmapjax.pipeline.stage1 import grid_offsets
@@ -50,7 +53,9 @@ class SearchConfig:
     sigmoid probabilities). 0.46: the fewest errors on lmo-tiny's val frames between the
     zoo detector's best scores of instances at least half visible (median 0.81) and of
     clutter frames and frames of other objects (median 0.25): `python
-    experiments/detection.py --split val`, docs/results.md "Detection mode"."""
+    experiments/detection.py --split val`, docs/results.md "Detection mode". refine: passes
+    of the run's box refiner over each candidate (models/refiner.py; 0: off); one, chosen
+    on val (a second moved the poses by less than a window in 282)."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
@@ -59,6 +64,7 @@ class SearchConfig:
     fine_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     nms_iou: float = 0.3
     absent_threshold: float = 0.46
+    refine: int = 1
 
 
 class Detections(NamedTuple):
@@ -116,6 +122,38 @@ def detector_search(det, frame, obj_ids, channels, config: SearchConfig = Search
         c = channels[o]
         keep = nms(boxes[c], scores[c], config.nms_iou, config.top_k)
         out[o] = Detections(boxes[c][keep], scores[c][keep])
+    return out
+
+
+@partial(jax.jit, static_argnums=(4,))
+def _refine(ref, frame, boxes, heads, passes):
+    """boxes (n,4) bbox xywh moved by `passes` refiner passes over their windows."""
+    net = nnx.merge(ref.graphdef, ref.state)
+    eye = jnp.eye(3, dtype=jnp.float32)
+    for _ in range(passes):
+        win = crop_window(frame, square_box(boxes, DEFAULT_SCALE), eye,
+                          size=ref.config.size)["image"]
+        boxes = refiner.apply(boxes, net(win, heads))
+    return boxes
+
+
+def refine_detections(ref, frame, found: dict, heads: dict,
+                      config: SearchConfig = SearchConfig()) -> dict:  # noqa: B008
+    """{obj_id: Detections} with every box moved by config.refine passes of the box
+    refiner ref (be.Net; object o's head heads[o]), all objects' boxes in one batch;
+    objects without a head, and config.refine 0, as they were."""
+    todo = [o for o in found if o in heads and len(found[o].boxes)]
+    if not config.refine or not todo:
+        return found
+    boxes = np.concatenate([found[o].boxes for o in todo]).astype(np.float32)
+    idx = np.concatenate([[heads[o]] * len(found[o].boxes) for o in todo]).astype(np.int32)
+    moved = np.asarray(_refine(ref, jnp.asarray(frame, jnp.float32), jnp.asarray(boxes),
+                               jnp.asarray(idx), int(config.refine)), np.float32)
+    out, i = dict(found), 0
+    for o in todo:
+        n = len(found[o].boxes)
+        out[o] = Detections(moved[i:i + n], found[o].scores)
+        i += n
     return out
 
 

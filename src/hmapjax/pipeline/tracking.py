@@ -3,8 +3,10 @@ places the next window.
 
 For each frame of one object's sequence: the window's box is the silhouette bbox of the
 object's points under the previous frame's pose (`pose_box`, BOP's bbox_obj of that pose,
-the box stage 1 was trained around), and the pose comes from Estimator.predict_frames on
-it. The search (Estimator.search_window, detection mode) re-detects the object, in the
+the box stage 1 was trained around), moved by the run's box refiner on the new frame when
+it has one (`refine`: without it a pose whose scale is a little off places a window a
+little off, and the error compounds frame after frame), and the pose comes from
+Estimator.predict_frames on it. The search (Estimator.search_window, detection mode) re-detects the object, in the
 same frame, when there is no previous pose, when the tracked pose's score (the mean
 selected-peak confidence) falls below `min_score`, or when the box leaves the frame; a
 frame where the search calls the object absent has no pose and the next one searches
@@ -26,11 +28,13 @@ class TrackConfig:
     """method: the back-end method whose pose is carried to the next frame; min_score: a
     tracked pose scoring below it is re-detected (a score is a mean peak confidence in
     [0, 1]); min_inside: the share of the box inside the frame below which the object
-    counts as leaving it."""
+    counts as leaving it; refine: the tracked box through the box refiner (Estimator.
+    refine_box) first."""
 
     method: str = "deephmap"
     min_score: float = 0.3
     min_inside: float = 0.5
+    refine: bool = True
 
 
 def pose_box(points, R, t, K):
@@ -75,6 +79,8 @@ def track(est, frames, K, obj_id: int, points, config: TrackConfig = TrackConfig
         if box is not None and inside_share(box, W, H) < config.min_inside:
             box = None
         r, searched = None, box is None
+        if box is not None and config.refine:
+            box = est.refine_box(image, obj_id, box)
         if box is not None:
             r = est.predict_frames([image], K, obj_id, [box], methods, key)
             c = r[config.method]

@@ -162,8 +162,14 @@ def _detector_task(config):
     return DetectorTask(config)
 
 
+def _refiner_task(config):
+    from hmapjax.train.refiner_task import RefinerTask
+
+    return RefinerTask(config)
+
+
 TASKS = {"toy": ToyTask, "heatmap": _heatmap_task, "corrnet": _corrnet_task,
-         "grouping": _grouping_task, "detector": _detector_task}
+         "grouping": _grouping_task, "detector": _detector_task, "refiner": _refiner_task}
 
 
 def get_task(config):
