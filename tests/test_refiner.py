@@ -110,4 +110,5 @@ def test_the_shipped_refiner_moves_detector_boxes_towards_the_gt(shipped, lmo_ti
     assert len(before) == 32
     # the scale error, what stage 1 minds most (experiments/window_sensitivity.py), halves
     assert np.median(after[:, 1]) < 0.6 * np.median(before[:, 1])
-    assert np.median(after[:, 0]) < np.median(before[:, 0]), (np.median(before, 0), np.median(after, 0))
+    assert np.median(after[:, 0]) < np.median(before[:, 0]), (np.median(before, 0),
+                                                             np.median(after, 0))
