@@ -8,10 +8,10 @@ it has one (`refine`: without it a pose whose scale is a little off places a win
 little off, and the error compounds frame after frame), and the pose comes from
 Estimator.predict_frames on it. The search (Estimator.search_window, detection mode)
 re-detects the object, in the same frame, when there is no previous pose, when the
-tracked pose's score (the mean selected-peak confidence) falls below `min_score`, or when the box leaves the frame; a
-frame where the search calls the object absent has no pose and the next one searches
-again. The previous pose places the window only; the back-end's solvers start from
-nothing (DLT and RANSAC need no seed).
+tracked pose's score (the mean selected-peak confidence) falls below `min_score`, or
+when the box leaves the frame; a frame where the search calls the object absent has no
+pose and the next one searches again. The previous pose places the window only; the
+back-end's solvers start from nothing (DLT and RANSAC need no seed).
 """
 
 from __future__ import annotations
