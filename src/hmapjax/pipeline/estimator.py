@@ -144,18 +144,8 @@ class Estimator:
                     per_obj[name].setdefault(o, net)
                 sources[f"{name}/obj_{obj:06d}" if obj else name] = (
                     f"{wd} @ step {step}, objects {served or 'none'}")
-        det, channels = None, {}
-        if detector is not None:
-            model, step, cfg = runs.restore_params(detector, task="detector")
-            det = be.Net.of(model, model.config)
-            channels = {int(o): i for i, o in enumerate(cfg["detector"]["obj_ids"])}
-            sources["detector"] = f"{detector} @ step {step}, objects {sorted(channels)}"
-        ref, heads = None, {}
-        if refiner is not None:
-            model, step, cfg = runs.restore_params(refiner, task="refiner")
-            ref = be.Net.of(model, model.config)
-            heads = {int(o): i for i, o in enumerate(cfg["refiner"]["obj_ids"])}
-            sources["refiner"] = f"{refiner} @ step {step}, objects {sorted(heads)}"
+        det, channels = _search_stage(detector, "detector", sources)
+        ref, heads = _search_stage(refiner, "refiner", sources)
         return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
                    _pool_config(config, pools), sources, boxes, det, channels, ref, heads)
 
@@ -353,6 +343,17 @@ class Estimator:
             raise KeyError(f"no stage-1 model for object {obj_id} (have "
                            f"{sorted(self.stage1)})")
         return self.stage1[obj_id]
+
+
+def _search_stage(wd, task: str, sources: dict):
+    """(be.Net, {obj_id: its output index}) of a search stage's workdir (detector or
+    refiner: one net of several objects, config <task>.obj_ids), or (None, {})."""
+    if wd is None:
+        return None, {}
+    model, step, cfg = runs.restore_params(wd, task=task)
+    index = {int(o): i for i, o in enumerate(cfg[task]["obj_ids"])}
+    sources[task] = f"{wd} @ step {step}, objects {sorted(index)}"
+    return be.Net.of(model, model.config), index
 
 
 def check_image_camera(image, K) -> None:

@@ -92,6 +92,20 @@ def load_frames(root, split: str, input_stride: int):
     return np.stack(ims), meta, dirs
 
 
+def check_dataset_objects(section, name: str, obj_ids, what: str) -> None:
+    """ConfigError unless config.<name> names a BOP dataset and objects (`what`: the net's
+    outputs they are) that its models_info.json has."""
+    if not section.dataset:
+        raise ConfigError(f"config.{name}.dataset: the task needs a BOP dataset")
+    if not obj_ids:
+        raise ConfigError(f"config.{name}.obj_ids: name the objects ({what}, in that order)")
+    info = bop.load_models_info(f"{section.dataset}/models/models_info.json")
+    unknown = sorted(set(obj_ids) - set(info))
+    if unknown:
+        raise ConfigError(f"config.{name}.obj_ids: {unknown} not in {section.dataset}'s "
+                          f"models_info.json (has {sorted(info)})")
+
+
 class DetectorTask:
     def __init__(self, config):
         dc = config.get("detector")
@@ -104,16 +118,7 @@ class DetectorTask:
 
     def prepare(self, config, workdir):
         dc = self.dc
-        if not dc.dataset:
-            raise ConfigError("config.detector.dataset: the task needs a BOP dataset")
-        if not dc.obj_ids:
-            raise ConfigError("config.detector.obj_ids: name the objects to detect (the "
-                              "net's output channels, in that order)")
-        info = bop.load_models_info(f"{dc.dataset}/models/models_info.json")
-        unknown = sorted(set(self.obj_ids) - set(info))
-        if unknown:
-            raise ConfigError(f"config.detector.obj_ids: {unknown} not in {dc.dataset}'s "
-                              f"models_info.json (has {sorted(info)})")
+        check_dataset_objects(dc, "detector", self.obj_ids, "the net's output channels")
         images, meta = [], []
         for split in dc.splits:
             x, m, _ = load_frames(dc.dataset, split, self.net.input_stride)
@@ -277,4 +282,5 @@ def _top_boxes(graphdef, state, images_u8, net: DetectorConfig):
     return b[:, :, 0], s[:, :, 0]
 
 
-__all__ = ["DetectorTask", "detector_defaults", "frame_boxes", "load_frames"]
+__all__ = ["DetectorTask", "detector_defaults", "frame_boxes", "load_frames",
+           "check_dataset_objects"]

@@ -27,6 +27,7 @@ from hmapjax.data.windows import DEFAULT_SCALE, square_box
 from hmapjax.models.augment import augment, augment_config
 from hmapjax.models.refiner import Refiner, apply, from_config, targets
 from hmapjax.train.config import ConfigError
+from hmapjax.train.detector_task import check_dataset_objects
 
 EVAL_INSTANCES = 512
 """evaluate() scores at most this many val instances (a fixed subset)."""
@@ -112,16 +113,7 @@ class RefinerTask:
 
     def prepare(self, config, workdir):
         rc = self.rc
-        if not rc.dataset:
-            raise ConfigError("config.refiner.dataset: the task needs a BOP dataset")
-        if not self.obj_ids:
-            raise ConfigError("config.refiner.obj_ids: name the objects (the net's heads, "
-                              "in that order)")
-        info = bop.load_models_info(f"{rc.dataset}/models/models_info.json")
-        unknown = sorted(set(self.obj_ids) - set(info))
-        if unknown:
-            raise ConfigError(f"config.refiner.obj_ids: {unknown} not in {rc.dataset}'s "
-                              f"models_info.json (has {sorted(info)})")
+        check_dataset_objects(rc, "refiner", self.obj_ids, "the net's heads")
         frames, rows = load_instances(rc.dataset, tuple(rc.splits), self.obj_ids,
                                       rc.min_visib)
         self.data = dict(frames=jnp.asarray(frames), rows=jnp.asarray(rows))
