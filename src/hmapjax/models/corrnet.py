@@ -230,12 +230,16 @@ class CorrNet(nnx.Module):
         self.blocks = nnx.List([_Block(c, config, rngs) for _ in range(config.blocks)])
         self.head = nnx.Linear(c, 1, rngs=rngs)
 
-    def __call__(self, features, valid, train: bool = False, return_channels: bool = False):
+    def __call__(self, features, valid, train: bool = False, return_channels: bool = False,
+                 channels=None):
+        """channels (B,8): the channel check's logits to use instead of computing them
+        (they enter the point net as constants either way; pipeline/end_to_end.py holds
+        them fixed for its finite-difference check)."""
         m = valid[..., None]
         features = jnp.where(m, features, 0.0)
         ch = jnp.zeros(valid.shape[:-1] + (NUM_CORNERS,), features.dtype)
         if self.check is not None:
-            ch = self.check(features, valid)
+            ch = self.check(features, valid) if channels is None else channels
             # The check learns from its own BCE only: the point loss's gradient through
             # this input (480 points against 8 channels) kept it at the prior.
             per_point = jnp.repeat(jax.lax.stop_gradient(ch), valid.shape[-1] // NUM_CORNERS,
@@ -348,7 +352,7 @@ def channel_loss(channel_logits, inlier, valid):
     return jnp.sum(jnp.where(has, bce, 0.0), -1) / n
 
 
-def _reprojection_error(P, xyz, target, clip_px):
+def reprojection_error(P, xyz, target, clip_px):
     """||pi(P X_i) - target_i|| (...,N), capped at clip_px, finite with finite gradients
     also for points at or behind the camera plane (those get clip_px)."""
     h = transform(xyz, P[..., :3], P[..., 3])
@@ -377,7 +381,7 @@ def geometric_loss(weights, uv, xyz, valid, inlier, uv_true, clip_px=100.0, mode
         target, sel = uv, jax.lax.stop_gradient(w > 0) & valid
     else:
         raise ValueError(f"mode must be 'true' or 'paper', got {mode!r}")
-    err = _reprojection_error(P, xyz, target, clip_px)
+    err = reprojection_error(P, xyz, target, clip_px)
     n = jnp.sum(sel, axis=-1)
     loss = jnp.sum(jnp.where(sel, err, 0.0), -1) / jnp.maximum(n, 1).astype(err.dtype)
     ok = info["valid"] & (n > 0) & (distinct_points(xyz, w > 0) >= MIN_POINTS)

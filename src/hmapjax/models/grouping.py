@@ -202,6 +202,13 @@ def _cell_norm(ij, w):
     return (2.0 * ij + 1.0) / w - 1.0
 
 
+def _real(x):
+    """x as an array of at least float32 (float64 stays float64: the float64 gradient
+    checks of tests/test_end_to_end.py)."""
+    x = jnp.asarray(x)
+    return x.astype(jnp.float64 if x.dtype == jnp.float64 else jnp.float32)
+
+
 def _affine(theta, xy):
     """theta (...,2,3) applied to points xy (...,M,2) -> (...,M,2)."""
     return jnp.einsum("...ij,...mj->...mi", theta[..., :2], xy) + theta[..., None, :, 2]
@@ -216,7 +223,7 @@ def resample(heatmaps, grid_size: int, theta=None):
     align_corners=False: the pooled map is sampled there bilinearly, zero outside; at
     identity this equals the pool exactly. Differentiable in heatmaps and theta.
     """
-    h = jnp.asarray(heatmaps).astype(jnp.float32)
+    h = _real(heatmaps)
     S, w, C = h.shape[-2], int(grid_size), h.shape[-1]
     if h.shape[-3] != S:
         raise ValueError(f"heatmaps must be square (...,S,S,C), got {h.shape}")
@@ -225,7 +232,7 @@ def resample(heatmaps, grid_size: int, theta=None):
     pooled = h.reshape(h.shape[:-3] + (w, f, w, f, C)).mean(axis=(-4, -2))
     if theta is None:
         return pooled
-    theta = jnp.asarray(theta).astype(jnp.float32)
+    theta = _real(theta)
     lead = jnp.broadcast_shapes(pooled.shape[:-3], theta.shape[:-2])
     cells = jnp.arange(w, dtype=jnp.float32)
     uu, vv = jnp.meshgrid(cells, cells)  # (w,w): row v, column u
@@ -254,10 +261,10 @@ def cell_to_window(ij, S: int, w: int, theta=None):
     every point here, though the identity map is the same on both axes) -> window pixels
     (...,2) of the S-window: (ij + 0.5) S / w - 0.5 for the identity, else through theta
     (...,2,3) as `resample` samples (the inverse of the resampling's cell placement)."""
-    ij = jnp.asarray(ij).astype(jnp.float32)
+    ij = _real(ij)
     if theta is None:
         return (ij + 0.5) * (S / w) - 0.5
-    src = _affine(jnp.asarray(theta, jnp.float32), _cell_norm(ij, w)[..., None, :])[..., 0, :]
+    src = _affine(_real(theta), _cell_norm(ij, w)[..., None, :])[..., 0, :]
     return ((src + 1.0) * S - 1.0) / 2.0
 
 
@@ -357,7 +364,7 @@ def _log_probs(logits, softmax, channel_mask=None):
     """log softmax (...,C,w*w) per channel or over all (masked channels out of the global
     normaliser: a finite -1e30 rather than -inf, so a sample with every channel masked
     gets a finite, zero gradient instead of NaN)."""
-    z = _flat(jnp.asarray(logits).astype(jnp.float32))
+    z = _flat(_real(logits))
     if softmax == "channel":
         return jax.nn.log_softmax(z, axis=-1)
     if softmax != "global":
@@ -417,7 +424,7 @@ SNAP_CELLS = 1.5
 def _value_at(heatmaps, uv):
     """Heatmap values (...,C) at the nearest pixel of uv (...,C,2) (clipped to the map)."""
     S0, S1 = heatmaps.shape[-3], heatmaps.shape[-2]
-    c = jnp.clip(jnp.round(uv).astype(jnp.int32), 0, jnp.asarray([S1 - 1, S0 - 1]))
+    c = jnp.clip(jnp.round(uv).astype(jnp.int32), 0, jnp.asarray([S1 - 1, S0 - 1], jnp.int32))
     flat = _flat(heatmaps)  # (...,C,S0*S1)
     idx = c[..., 1] * S1 + c[..., 0]
     return jnp.take_along_axis(flat, idx[..., None], axis=-1)[..., 0]

@@ -185,18 +185,36 @@ def plausible_pose(R, t, A, K, corners, size: int):
     return front & inside & sized
 
 
+def pg_select(probs, heatmaps, theta, config: BackendConfig) -> dict:
+    """The PG's selection from its probabilities probs (...,w,w,8) (grouping_probs) on the
+    merged heatmaps (...,S,S,8): select_peaks within config.pg_snap_cells, then
+    config.pg_unsnapped's rule -> select_peaks' dict (uv, valid, score) + `snapped`
+    (...,8): the channels whose point is a local max near the PG's cell (the others have
+    max grouping's peak, or none). The one PG selection of every method and of the
+    end-to-end back-end (pipeline/end_to_end.py)."""
+    S, w = heatmaps.shape[-2], probs.shape[-2]
+    sel = grouping_lib.select_peaks(probs, heatmaps, threshold=config.peak_threshold,
+                                    theta=theta, snap_radius=config.pg_snap_cells * S / w)
+    snapped = sel["valid"]
+    if config.pg_unsnapped == "max":
+        sel = grouping_lib.max_fallback(sel, heatmaps, config.peak_threshold)
+    return {**sel, "snapped": snapped}
+
+
 def _select(grouping, pg, heatmaps, config):
     if grouping == "max":
         return grouping_lib.max_select(heatmaps, threshold=config.peak_threshold)
     model = nnx.merge(pg.graphdef, pg.state)
     probs = grouping_lib.grouping_probs(model(heatmaps, train=False), pg.config.softmax)
-    S, w = heatmaps.shape[-2], probs.shape[-2]
-    sel = grouping_lib.select_peaks(probs, heatmaps, threshold=config.peak_threshold,
-                                    theta=model.stn_theta(),
-                                    snap_radius=config.pg_snap_cells * S / w)
-    if config.pg_unsnapped == "max":
-        sel = grouping_lib.max_fallback(sel, heatmaps, config.peak_threshold)
+    sel = pg_select(probs, heatmaps, model.stn_theta(), config)
+    del sel["snapped"]
     return {**sel, "probs": probs}
+
+
+def box_frame(corners) -> dict:
+    """CorrNet's 3-D normalisation of a box: centre and half diagonal of corners (...,8,3)."""
+    return {"centre": 0.5 * (corners[..., 0, :] + corners[..., 7, :]),
+            "scale": 0.5 * jnp.linalg.norm(corners[..., 7, :] - corners[..., 0, :], axis=-1)}
 
 
 def _score_jnp(scoring, net, c, corr, K, box):
@@ -216,11 +234,6 @@ def _score_jnp(scoring, net, c, corr, K, box):
     return R, t, ok, w
 
 
-def _box(corners):
-    return {"centre": 0.5 * (corners[:, 0] + corners[:, 7]),
-            "scale": 0.5 * jnp.linalg.norm(corners[:, 7] - corners[:, 0], axis=-1)}
-
-
 @partial(jax.jit, static_argnames=("grouping", "config"))
 def _pool(key, heatmaps, A, corners, grouping, config, pg):
     """One grouping's selection and hypothesis pool (as correspondences) of a batch of
@@ -238,7 +251,7 @@ def _pool(key, heatmaps, A, corners, grouping, config, pg):
 def _score(corr, A, K, corners, scoring, config, size, net):
     """A jnp scorer ("dlt" or "corrnet", whose net says which CorrNet) on a pool:
     R, t, ok (& plausible_pose) and CorrNet's weights."""
-    R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, _box(corners))
+    R, t, ok, *w = _score_jnp(scoring, net, config, corr, K, box_frame(corners))
     out = {"R": R, "t": t, "ok": ok & plausible_pose(R, t, A, K, corners, size)}
     if w:
         out["weights"] = w[0]

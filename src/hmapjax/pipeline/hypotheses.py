@@ -87,21 +87,27 @@ def check_pool_size(n_per_channel: int, num_channels: int = NUM_CORNERS) -> None
             f"{num_channels * MAX_PER_CHANNEL} per pool; see hypotheses.MAX_PER_CHANNEL)")
 
 
-def _pool_impl(key, heatmaps, peaks_uv, peak_valid, threshold, radius, n_per_channel,
-               weighted):
+def peak_patches(heatmaps, peaks_uv, radius):
+    """The (2 ceil(R) + 1)^2 block of each channel around its peak's nearest pixel.
+
+    heatmaps (S0,S1,C), peaks_uv (C,2) window px, radius R (static) -> dict: conf
+    (C,side,side) the heatmap there (-inf outside the window), pu / pv (C,side,side) the
+    blocks' pixel coordinates (u, v), d2 (C,side,side) their squared distance to the
+    (sub-pixel) peak, peak (C,2) the peaks with non-finite ones at 0, inside (C,) the peak
+    finite with its nearest pixel in the window. What the pool samples from and the
+    end-to-end back-end's weighted peak averages over (pipeline/end_to_end.py)."""
     S0, S1, C = heatmaps.shape
     r = int(ceil(radius))
     side = 2 * r + 1
-    h = jnp.moveaxis(heatmaps.astype(jnp.float32), -1, 0)  # (C,S0,S1)
+    h = jnp.moveaxis(heatmaps, -1, 0)  # (C,S0,S1)
     # Pad with -inf: pixels outside the window never qualify (conf > threshold fails).
     hp = jnp.pad(h, ((0, 0), (r, r), (r, r)), constant_values=-jnp.inf)
-    peaks = peaks_uv.astype(jnp.float32)
+    peaks = jnp.asarray(peaks_uv)
     finite = jnp.all(jnp.isfinite(peaks), axis=-1)
     safe = jnp.where(finite[:, None], peaks, 0.0)
-    centre = jnp.round(safe).astype(jnp.int32)  # (C,2) nearest pixel (u, v)
+    centre = jnp.round(jax.lax.stop_gradient(safe)).astype(jnp.int32)  # nearest pixel (u, v)
     inside = (finite & (centre[:, 0] >= 0) & (centre[:, 0] < S1) & (centre[:, 1] >= 0)
               & (centre[:, 1] < S0))
-    peak_ok = inside & peak_valid
     cu = jnp.clip(centre[:, 0], 0, S1 - 1)
     cv = jnp.clip(centre[:, 1], 0, S0 - 1)
 
@@ -110,10 +116,22 @@ def _pool_impl(key, heatmaps, peaks_uv, peak_valid, threshold, radius, n_per_cha
 
     conf = jax.vmap(patch)(hp, cu, cv)  # (C,side,side)
     off = jnp.arange(side, dtype=jnp.int32) - r
-    pu = (cu[:, None, None] + off[None, None, :]).astype(jnp.float32)  # (C,1,side)
-    pv = (cv[:, None, None] + off[None, :, None]).astype(jnp.float32)  # (C,side,1)
+    pu = (cu[:, None, None] + off[None, None, :]).astype(safe.dtype)  # (C,1,side)
+    pv = (cv[:, None, None] + off[None, :, None]).astype(safe.dtype)  # (C,side,1)
     pu, pv = jnp.broadcast_arrays(pu, pv)
     d2 = (pu - safe[:, 0, None, None]) ** 2 + (pv - safe[:, 1, None, None]) ** 2
+    return dict(conf=conf, pu=pu, pv=pv, d2=d2, peak=safe, inside=inside)
+
+
+def _pool_impl(key, heatmaps, peaks_uv, peak_valid, threshold, radius, n_per_channel,
+               weighted):
+    C = heatmaps.shape[-1]
+    r = int(ceil(radius))
+    side = 2 * r + 1
+    pp = peak_patches(heatmaps.astype(jnp.float32), peaks_uv.astype(jnp.float32), radius)
+    conf, pu, pv, d2, safe = pp["conf"], pp["pu"], pp["pv"], pp["d2"], pp["peak"]
+    peak_ok = pp["inside"] & peak_valid
+    off = jnp.arange(side, dtype=jnp.int32) - r
     not_peak_pixel = ~((off[None, :, None] == 0) & (off[None, None, :] == 0))
     eligible = ((d2 <= radius * radius) & (conf > threshold) & not_peak_pixel
                 & peak_ok[:, None, None])
