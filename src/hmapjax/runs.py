@@ -39,7 +39,8 @@ from hmapjax.bop.write import atomic_write
 __all__ = ["CONFIG", "LOG", "CHECKPOINTS", "RunError", "TrainRecord", "EvalRecord",
            "read_config", "write_config", "read_log", "last_eval", "cut_log", "write_text",
            "latest_step", "find_stages", "Restored", "restore_params", "STAGE_TASKS",
-           "PARAMS", "MANIFEST", "export_params", "sha256", "check_files", "is_stage"]
+           "PARAMS", "MANIFEST", "export_params", "export_model", "sha256", "check_files",
+           "is_stage"]
 
 CONFIG, LOG, CHECKPOINTS = "config.json", "log.jsonl", "checkpoints"
 PARAMS, MANIFEST = "params.npz", "manifest.json"
@@ -239,11 +240,17 @@ def export_params(workdir, dest, *, dtype="float16", best: bool = False) -> dict
     its config.json: floating-point parameters cast to `dtype` (the model's other
     variables, batch-norm statistics, keep theirs), compressed. -> {'step', 'n_params',
     'bytes'}."""
+    model, step, cfg = restore_params(workdir, best=best)
+    return export_model(model, step, cfg, dest, dtype=dtype)
+
+
+def export_model(model, step: int, cfg: dict, dest, *, dtype="float16") -> dict:
+    """A stage's net (an nnx.Module of the task in cfg, e.g. a fine-tuned one) written as an
+    exported run: dest/config.json (cfg) + params.npz, as export_params writes them."""
     import jax
     import numpy as np
     from flax import nnx
 
-    model, step, cfg = restore_params(workdir, best=best)
     _, params, rest = nnx.split(model, nnx.Param, ...)
     arrays = {STEP_KEY: np.asarray(step, np.int64)}
     n = 0

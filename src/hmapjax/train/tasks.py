@@ -168,8 +168,15 @@ def _refiner_task(config):
     return RefinerTask(config)
 
 
+def _finetune_task(config):
+    from hmapjax.train.finetune_task import FinetuneTask
+
+    return FinetuneTask(config)
+
+
 TASKS = {"toy": ToyTask, "heatmap": _heatmap_task, "corrnet": _corrnet_task,
-         "grouping": _grouping_task, "detector": _detector_task, "refiner": _refiner_task}
+         "grouping": _grouping_task, "detector": _detector_task, "refiner": _refiner_task,
+         "finetune": _finetune_task}
 
 
 def get_task(config):
