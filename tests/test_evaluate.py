@@ -126,3 +126,26 @@ def test_unknown_or_absent_object_is_a_clear_error(lmo_tiny):
     with pytest.raises(bop.BOPFormatError,
                        match="train: no instance of object 2 at least 150% visible"):
         ev.oracle_windows(lmo_tiny, OBJ, split="train", min_visib=1.5)
+
+
+def test_ycbv_style_rows_carry_both_auc_columns_by_hand():
+    """table_rows of a YCB-V-like evaluation: the ADD-S AUC and the ADD(-S) AUC (VOCap
+    over [0, 0.1 m], the toolbox's step curve: each interval [d_i-1, d_i] at accuracy
+    i / n, closed at 0.1 with the last) of hand-set errors. ADD(-S) 10, 30 mm and a failed
+    pose: 1/3 on [0, 0.01], 2/3 on [0.01, 0.1] -> (0.01 / 3 + 0.09 * 2 / 3) / 0.1 = 0.6333;
+    ADD-S 5, 5, 200 mm: 1/3 on [0, 0.005], 2/3 on [0.005, 0.1] -> 0.65."""
+    from types import SimpleNamespace
+
+    from hmapjax.pipeline.report import table_rows
+
+    uv = np.full((3, 8, 2), 64.0, np.float32)
+    pose = {"add_mm": np.array([10.0, 30.0, np.inf]), "adds_mm": np.array([5.0, 5.0, 200.0]),
+            "proj2d_px": np.array([1.0, 9.0, np.inf]), "sel_uv": uv, "ms": 1.0}
+    ev = SimpleNamespace(
+        objects={1: SimpleNamespace(ids=[(48, i, 0) for i in range(3)], uv_gt=uv,
+                                    stage1_ms=1.0, poses={"deephmap": pose})},
+        models={1: SimpleNamespace(diameter=150.0)}, methods=["deephmap"], ycbv_style=True)
+    row = table_rows(ev)[0]
+    assert row["add_auc"] == pytest.approx((0.01 / 3 + 0.09 * 2 / 3) / 0.1, abs=1e-6)
+    assert row["adds_auc"] == pytest.approx((0.005 / 3 + 0.095 * 2 / 3) / 0.1, abs=1e-6)
+    assert row["add_0.1d"] == pytest.approx(1 / 3) and row["proj2d_5px"] == pytest.approx(1 / 3)

@@ -249,6 +249,7 @@ def test_every_preset_writes_a_val_split_of_its_own(lmo_tiny, lm_tiny):
     assert sum(1 for _ in bop.iter_instances(lmo_tiny, "val", 2, 0.0)) == p.n_val
 
 
+@pytest.mark.slow  # 66 s: synthesizes two datasets to compare their manifests
 def test_split_frames_are_set_per_split(tmp_path):
     from hmapjax.synth.presets import with_frames
 
@@ -404,3 +405,46 @@ def test_a_video_scene_is_one_layout_along_a_smooth_camera_path():
     assert all(0.5 * p.motion < np.degrees(s) < 3.0 * p.motion for s in steps), steps
     assert scenes.manifest_of(p, 0)["preset"]["motion"] == p.motion
     assert "motion" not in scenes.manifest_of(PRESETS["lmo-tiny"], 0)["preset"]
+
+
+def test_ycbv_scenes_are_videos_of_a_subset_with_the_light_turning():
+    """ycbv-tiny: test and val scenes numbered from YCB-V's 48, each a video of its own
+    pack of 5-7 of the 8 objects (the same subset and relative poses in every frame, all
+    annotated), the light turned by light_change degrees a frame about the camera's axis;
+    the new keys stay out of an LM-O-like preset's manifest (older datasets resume)."""
+    from hmapjax.synth.objects import procedural_models
+    from hmapjax.synth.presets import YCBV_SCENE_ID
+
+    p = PRESETS["ycbv-tiny"]
+    plan = scenes._scene_plan(p, list(range(1, 9)))
+    for split, n in (("test", p.test_frames), ("val", p.n_val)):
+        assert [(s, t, k) for sp, s, t, k in plan if sp == split] == [
+            (YCBV_SCENE_ID + i, None, n) for i in range(p.scenes)]
+    assert [s for sp, s, *_ in plan if sp == "train"] == list(range(1, 9))  # LM-like
+    models = list(procedural_models()[i] for i in range(1, 9))
+    K = np.asarray(scenes.LINEMOD_K)
+    sizes = set()
+    for scene in range(6):
+        lays = [scenes.sample_frame(np.random.default_rng([0, 1, scene, 0]), p, models,
+                                    None, K, frame=f) for f in (0, 1, 5)]
+        ids = lays[0].annotated
+        sizes.add(len(ids))
+        assert 5 <= len(ids) <= 7 and ids == sorted(ids)
+        assert list(np.flatnonzero(lays[0].present)) == ids
+        for lay in lays[1:]:
+            assert lay.annotated == ids
+            a, b = ids[0], ids[1]
+            np.testing.assert_allclose(lay.R[a].T @ lay.R[b], lays[0].R[a].T @ lays[0].R[b],
+                                       atol=1e-9)
+        for lay, f in zip(lays[1:], (1, 5), strict=True):
+            np.testing.assert_allclose(lay.light, scenes._rot_z(np.radians(3.0 * f))
+                                       @ lays[0].light, atol=1e-12)
+            want = np.clip(lays[0].ambient + 0.15 * np.sin(np.radians(3.0 * f)), 0.15, 0.75)
+            assert lay.ambient == pytest.approx(want)
+    assert len(sizes) > 1  # the subsets differ in size from scene to scene
+    assert scenes._n_slots(p, 8) == 7
+    m = scenes.manifest_of(p, 0)["preset"]
+    assert (m["scenes"], m["objects_per_scene"], m["light_change"], m["pack_width"]) == (
+        4, [5, 7], 3.0, 0.15)
+    plain = scenes.manifest_of(PRESETS["lmo-tiny"], 0)["preset"]
+    assert not {"scenes", "objects_per_scene", "light_change", "pack_width"} & set(plain)

@@ -84,10 +84,11 @@ def table_rows(ev) -> list[dict]:
                    "proj2d_5px": float(np.mean(p["proj2d_px"] < 5.0)),
                    "fps": false_selections(p["sel_uv"], r.uv_gt),
                    "ms_per_window": r.stage1_ms + p["ms"]}
-            if ev.ycbv_style:
+            if ev.ycbv_style:  # the paper's table 3: VOCap AUCs over [0, 0.1 m]
                 from hmapjax.metrics import vocap_auc
 
                 row["adds_auc"] = float(vocap_auc(np.minimum(p["adds_mm"] / 1e3, 1e9), 0.1))
+                row["add_auc"] = float(vocap_auc(np.minimum(p["add_mm"] / 1e3, 1e9), 0.1))
             rows.append(row)
     for m in ev.methods:
         mine = [x for x in rows if x["method"] == m]
@@ -119,9 +120,9 @@ def definitions(methods) -> list[str]:
 
 def markdown_table(rows, ev) -> str:
     """The table of `rows` (table_rows), then the definitions of its baselines."""
-    cols = ["add_0.1d", "proj2d_5px"] + (["adds_auc"] if ev.ycbv_style else [])
+    cols = ["add_0.1d", "proj2d_5px"] + (["adds_auc", "add_auc"] if ev.ycbv_style else [])
     head = {"add_0.1d": "ADD(-S) 0.1d", "proj2d_5px": "2D proj. 5 px",
-            "adds_auc": "ADD-S AUC"}
+            "adds_auc": "ADD-S AUC", "add_auc": "ADD(-S) AUC"}
     lines = ["| object | method | windows | " + " | ".join(head[c] for c in cols)
              + " | FPS / 100 ch. | ms / window (batched) |", "|" + "---|" * (len(cols) + 5)]
     for x in rows:

@@ -30,10 +30,19 @@ class Preset:
     motion: degrees of camera azimuth per frame; > 0 makes each LM-O-like test and val
     scene a video (one layout, consecutive im_ids along a smooth camera path,
     scenes.orbit), what tracking is measured on; 0: independent frames.
+    scenes: test and val scenes of a "ycbv" preset (YCB-Video's test split is 12 video
+    sequences of table-top clutter), each its own layout; objects_per_scene: (min, max)
+    objects of the library a ycbv scene places (a random subset, fixed along its video;
+    every placed object annotated); light_change: degrees per frame the light turns about
+    the camera's axis along a video (its ambient level swinging with it): YCB-V's lighting
+    changes within a sequence. LM-O-like presets keep 1, None, 0.
+    pack_width: how wide the pack of an LM-O-like or ycbv frame is across the line of
+    sight, relative to its spread (its length along it is 1.2): narrower, the objects stand
+    more behind one another (stronger occlusion).
     """
 
     name: str
-    kind: str  # "lm" or "lmo"
+    kind: str  # "lm", "lmo" or "ycbv"
     n_objects: int | None
     train_frames: int
     test_frames: int
@@ -45,6 +54,10 @@ class Preset:
     val_frames: int | None = None
     pbr_frames: int = 0
     motion: float = 0.0
+    scenes: int = 1
+    objects_per_scene: tuple[int, int] | None = None
+    light_change: float = 0.0
+    pack_width: float = 0.35
 
     @property
     def n_val(self) -> int:
@@ -68,7 +81,21 @@ PRESETS = {
     "lmo-video-tiny": Preset("lmo-video-tiny", "lmo", 5, train_frames=1, test_frames=60,
                              elevation=(10.0, 30.0), distance=(700.0, 1000.0),
                              distractors=(1, 2), val_frames=30, motion=1.5),
+    # YCB-V-like (synthetic): table-top clutter of more objects (8 of the library, the two
+    # symmetric ones among them: can, eggbox), a video per scene with the light changing,
+    # lower views and a tighter pack than LM-O-like frames (stronger occlusion)
+    # (mean visib_fract of the test instances 0.64 over 8 layouts, LM-O-like lmo-tiny's 0.78:
+    # experiments/table_ycbv.py reports its own)
+    "ycbv-tiny": Preset("ycbv-tiny", "ycbv", 8, train_frames=1, test_frames=20,
+                        elevation=(5.0, 30.0), distance=(650.0, 1000.0), distractors=(1, 2),
+                        val_frames=8, motion=2.0, scenes=4, objects_per_scene=(5, 7),
+                        light_change=3.0, pack_width=0.15),
+    "ycbv": Preset("ycbv", "ycbv", None, train_frames=50, test_frames=150,
+                   elevation=(5.0, 30.0), distance=(650.0, 1000.0), val_frames=60,
+                   motion=1.0, scenes=12, objects_per_scene=(5, 8), light_change=1.5,
+                   pack_width=0.15),
 }
+YCBV_SCENE_ID = 48  # YCB-Video's test scenes are 48-59
 LMO_SCENE_ID = 2  # Occluded LineMOD is LineMOD's scene 2 (the benchvise sequence)
 PBR_SCENE_ID = 0  # train_pbr's one scene (LM-like scenes are numbered by obj_id, from 1)
 

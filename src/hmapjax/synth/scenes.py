@@ -57,6 +57,7 @@ from hmapjax.synth.presets import (
     LINEMOD_K,
     LMO_SCENE_ID,
     PBR_SCENE_ID,
+    YCBV_SCENE_ID,
     Preset,
     SynthError,
     with_frames,
@@ -98,13 +99,14 @@ def _footprint(model):
     return 0.5 * float(np.hypot(model.sizes[0], model.sizes[1]))
 
 
-def _place(rng, models, ids, centre_first, avoid_dir=None, ring=(30.0, 150.0), tries=200):
+def _place(rng, models, ids, centre_first, avoid_dir=None, ring=(30.0, 150.0), tries=200,
+           width: float = 0.35):
     """Table positions (x, y) for objects `ids`, no two footprints overlapping. With
     `centre_first` the first object stands at the origin and the others on a ring of
     `ring` mm beyond the footprints, outside +-70 deg of `avoid_dir` (the direction
     towards the camera, so distractors do not hide the target); otherwise all are packed
     around the origin as tightly as the footprints allow, spread along `avoid_dir` more
-    than across it (LM-O-like)."""
+    than across it (LM-O-like: `width` of the spread across, 1.2 along)."""
     radius = [_footprint(models[i]) for i in ids]
     pos = []
     for k, r in enumerate(radius):
@@ -119,7 +121,7 @@ def _place(rng, models, ids, centre_first, avoid_dir=None, ring=(30.0, 150.0), t
                 p = d * np.array([np.cos(a), np.sin(a)])
             else:  # packed in a file along the line of sight: they hide one another
                 spread = (0.3 + 0.05 * attempt) * sum(radius) / np.sqrt(len(radius))
-                along, across = rng.normal(0.0, spread, 2) * np.array([1.2, 0.35])
+                along, across = rng.normal(0.0, spread, 2) * np.array([1.2, width])
                 d = np.array([np.cos(avoid_dir), np.sin(avoid_dir)])
                 p = along * d + across * np.array([-d[1], d[0]])
             gap = 1.0 if centre_first else PACKING  # LM-O's objects touch
@@ -160,7 +162,10 @@ def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
         annotated = [target]
     else:
         ids = rng.permutation(M).tolist()
-        xy = _place(rng, models, ids, False, avoid_dir=az)
+        if preset.objects_per_scene is not None:  # a ycbv scene: its own subset
+            lo, hi = (min(M, k) for k in preset.objects_per_scene)
+            ids = ids[: int(rng.integers(lo, hi + 1))]
+        xy = _place(rng, models, ids, False, avoid_dir=az, width=preset.pack_width)
         annotated = sorted(ids)
     yaw = {i: rng.uniform(-np.pi, np.pi) for i in ids}
     R_ow = {i: _rot_z(yaw[i]) for i in ids}
@@ -193,8 +198,12 @@ def sample_frame(rng, preset: Preset, models: list, target: int | None, K,
     for i in ids:
         R[i], t[i], present[i] = R_wc @ R_ow[i], R_wc @ t_ow[i] + t_wc, True
     light = rng.normal(0.0, 1.0, 3) + np.array([0.0, -1.0, -1.5])  # from above, camera side
-    return FrameLayout(R, t, present, annotated, light / np.linalg.norm(light),
-                       float(rng.uniform(0.3, 0.6)))
+    ambient = float(rng.uniform(0.3, 0.6))
+    if frame is not None and preset.light_change:  # the light turns along the video
+        a = np.radians(preset.light_change) * frame
+        light = _rot_z(a) @ light
+        ambient = float(np.clip(ambient + 0.15 * np.sin(a), 0.15, 0.75))
+    return FrameLayout(R, t, present, annotated, light / np.linalg.norm(light), ambient)
 
 
 ORBIT_PERIOD = 90.0
@@ -285,6 +294,8 @@ def _scene_plan(preset: Preset, obj_ids: list[int]):
         # left the train and test bytes of every earlier dataset unchanged
         if preset.kind == "lm":
             plan += [(split, o, i, n) for i, o in enumerate(obj_ids)]
+        elif preset.kind == "ycbv":
+            plan += [(split, YCBV_SCENE_ID + k, None, n) for k in range(preset.scenes)]
         else:
             plan.append((split, LMO_SCENE_ID, None, n))
     if preset.pbr_frames:  # last, for the same reason
@@ -403,8 +414,10 @@ def manifest_of(preset: Preset, seed: int, models_dir=None, scale: float = 1.0) 
     had, so older folders still resume. With models_dir it records the layout's length
     scale (sample_frame) too."""
     args = asdict(preset)
-    for k in ("pbr_frames", "motion"):  # absent at their default: the older manifests
-        if not args[k]:
+    defaults = {"pbr_frames": 0, "motion": 0.0, "scenes": 1, "objects_per_scene": None,
+                "light_change": 0.0, "pack_width": 0.35}
+    for k, v in defaults.items():  # absent at their default: the older manifests
+        if args[k] == v:
             del args[k]
     m = {"preset": args, "seed": int(seed),
          "models": None if models_dir is None else str(Path(models_dir).resolve())}
@@ -536,8 +549,13 @@ def _write_scene(final: Path, frame_fn, p, model_list, ids, target, n, K, seed, 
 
 
 def _n_slots(p: Preset, n_models: int) -> int:
-    """Objects one frame can show: the target and its distractors, or all (LM-O-like)."""
-    return min(n_models, 1 + p.distractors[1]) if p.kind == "lm" else n_models
+    """Objects one frame can show: the target and its distractors, a ycbv scene's most, or
+    all (LM-O-like)."""
+    if p.kind == "lm":
+        return min(n_models, 1 + p.distractors[1])
+    if p.objects_per_scene is not None:
+        return min(n_models, p.objects_per_scene[1])
+    return n_models
 
 
 def _slots(present, n):

@@ -1,0 +1,138 @@
+"""The paper's YCB-V table (table 3) in its format, on the YCB-V-like synthetic preset
+ycbv-tiny: per object the ADD-S AUC and the ADD(-S) AUC (VOCap over [0, 0.1 m], the YCB-Video
+toolbox's) of DeepHMap and DeepHMap++, and their means. Writes docs/tables/ycbv[_val].*.
+
+    python experiments/table_ycbv.py [--split val|test] [--run zoo/lmo-tiny]
+
+Data: `hmapjax synth --preset ycbv-tiny --seed 0` (runs/zoo-work/ycbv-tiny, made when
+absent): 8 library objects (can and eggbox symmetric, in models_info.json), 4 test and 4 val
+scenes (20 and 8 frames), each a video of a table-top pack of 5-7 of them with the light
+turning along it.
+
+The stages are the shipped zoo/lmo-tiny's, trained on lmo-tiny (objects 1-5), not on
+ycbv-tiny's own frames: this is a transfer to stronger occlusion, clutter of unseen objects
+and changing light, and the objects without a stage 1 (6-8, both symmetric ones among
+them) are listed as not evaluated. The paper's YCB-V nets are trained on YCB-V.
+Also reported: the test instances' mean visib_fract (the occlusion level, beside lmo-tiny's)
+and ADD(-S) 0.1 d / 2-D 5 px with paired intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import zoo as zoo_exp
+from zoo_eval import DEFAULT_RUN, OUT, ci_text, evaluate, intervals, write
+
+METHODS = ("deephmap", "deephmappp")
+PRESET = "ycbv-tiny"
+COMMAND = "python experiments/table_ycbv.py"
+
+
+def ycbv_dataset(work: Path = zoo_exp.WORK) -> Path:
+    """work/ycbv-tiny (the preset as it is, seed 0), made when absent or unfinished."""
+    from hmapjax.synth.scenes import synthesize
+
+    return synthesize(work / PRESET, PRESET, seed=0)
+
+
+def visibility(root: Path, split: str) -> tuple[float, float, int]:
+    """(mean visib_fract, share below 0.5, instances) of a split's annotated instances."""
+    import numpy as np
+
+    from hmapjax import bop
+
+    v = [g.info.visib_fract for s in bop.list_scenes(root / split)
+         for im in bop.load_scene(bop.scene_path(root, split, s)).images.values()
+         for g in im.gts]
+    return float(np.mean(v)), float(np.mean(np.asarray(v) < 0.5)), len(v)
+
+
+def _rel(path) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(zoo_exp.REPO)) if p.is_relative_to(zoo_exp.REPO) else str(p)
+
+
+def run(split: str = "test", run_dir=DEFAULT_RUN, out: Path = OUT, log=print) -> Path:
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hmapjax import bop
+    from hmapjax.pipeline.report import table_rows
+
+    data = ycbv_dataset()
+    ev = evaluate(run_dir, data, list(METHODS), split)
+    rows = table_rows(ev)
+    by = {(r["obj_id"], r["method"]): r for r in rows}
+    ci = {k: intervals(ev, *METHODS, k) for k in ("add_0.1d", "proj2d_5px")}
+    lines = ["| object | windows | ADD-S AUC DeepHMap | DeepHMap++ | ADD(-S) AUC DeepHMap | "
+             "DeepHMap++ | ADD(-S) 0.1d diff [95% CI] | 2D 5 px DeepHMap | DeepHMap++ | "
+             "diff [95% CI] |", "|" + "---|" * 10]
+    out_rows = []
+    for o in [*ev.objects, "mean"]:
+        a, b = by[(o, "deephmap")], by[(o, "deephmappp")]
+        k = "all" if o == "mean" else o
+        label = str(o)
+        lines.append(
+            f"| {label} | {a['windows']} | {100 * a['adds_auc']:.1f} | {100 * b['adds_auc']:.1f} "
+            f"| {100 * a['add_auc']:.1f} | {100 * b['add_auc']:.1f} | "
+            f"{ci_text(ci['add_0.1d'][k])} | {100 * a['proj2d_5px']:.1f}% | "
+            f"{100 * b['proj2d_5px']:.1f}% | {ci_text(ci['proj2d_5px'][k])} |")
+        out_rows.append({"obj_id": o, "windows": a["windows"],
+                         **{f"{m}_{c}": by[(o, m)][c] for m in METHODS
+                            for c in ("adds_auc", "add_auc", "add_0.1d", "proj2d_5px")}})
+    info = bop.load_models_info(data / "models" / "models_info.json")
+    missing = sorted(set(info) - set(ev.objects))
+    sym = [o for o, i in info.items() if len(i.symmetries_continuous) or len(i.symmetries_discrete)]
+    mv, low, n = visibility(data, split)
+    lmo = zoo_exp.WORK / "lmo-tiny"
+    lmo_line = ""
+    if (lmo / split).is_dir():
+        lv, llow, _ = visibility(lmo, split)
+        lmo_line = f" (lmo-tiny's {split}: {lv:.2f}, {100 * llow:.0f}% below 0.5)"
+    notes = [
+        f"{_rel(run_dir)} on {PRESET} **{split}** (synthetic, YCB-V-like), oracle windows. AUCs: "
+        "VOCap over [0, 0.1 m] (metrics.vocap_auc, the YCB-Video toolbox's), x 100; ADD-S "
+        "for every object, ADD(-S) the ADD of asymmetric and the ADD-S of symmetric objects "
+        "(the paper's table 3 columns). diff: DeepHMap++ - DeepHMap in points with its 95% "
+        "paired-bootstrap interval over the same windows; * where it excludes 0. The mean row "
+        "is the mean of the objects'.",
+        "",
+        f"Occlusion: the {split} instances' mean visib_fract is {mv:.2f}, {100 * low:.0f}% of "
+        f"{n} below 0.5{lmo_line}.",
+        "",
+        f"Not evaluated (no stage 1 in the run, trained on lmo-tiny's objects 1-5): objects "
+        f"{missing}; symmetric objects of the preset: {sym}. The stages were not trained on "
+        f"{PRESET}'s frames: a transfer, not the paper's protocol (its YCB-V nets train on "
+        "YCB-V).",
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    objs = [r for r in out_rows if r["obj_id"] != "mean"]
+    x = np.arange(len(objs))
+    for ax, c, name in zip(axes, ("adds_auc", "add_auc"), ("ADD-S AUC", "ADD(-S) AUC"),
+                           strict=True):
+        for i, (m, lab) in enumerate((("deephmap", "DeepHMap"), ("deephmappp", "DeepHMap++"))):
+            ax.bar(x + (i - 0.5) * 0.38, [100 * r[f"{m}_{c}"] for r in objs], 0.38, label=lab)
+        ax.set(xticks=x, xticklabels=[str(r["obj_id"]) for r in objs], xlabel="object",
+               ylabel=f"{name} (x 100)", title=f"{name}, {PRESET} {split}")
+        ax.legend()
+    name = "ycbv" if split == "test" else f"ycbv_{split}"
+    cmd = COMMAND if split == "test" else f"{COMMAND} --split {split}"
+    title = f"DeepHMap vs DeepHMap++ on {PRESET} {split} (synthetic), the paper's table 3 format"
+    path = write(name, title, cmd, "\n".join(lines), notes, out_rows, fig, out)
+    log(path)
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--split", choices=("val", "test"), default="test")
+    ap.add_argument("--run", dest="run_dir", default=str(DEFAULT_RUN))
+    run(**vars(ap.parse_args(argv)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
