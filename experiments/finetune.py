@@ -193,15 +193,15 @@ def table(split: str, run: Path, tuned: Path, data: Path, facts: dict, out: Path
         lines.append(
             f"| {o} | {a['windows']} | {100 * a['add_0.1d']:.1f}% | {100 * b['add_0.1d']:.1f}% | "
             f"{ci_text(ci['add'][k])} | {100 * a['proj2d_5px']:.1f}% | "
-            f"{100 * b['proj2d_5px']:.1f}% | {ci_text(ci['2d'][k])} | {100 * a['fps']:.1f}% | "
-            f"{100 * b['fps']:.1f}% |")
+            f"{100 * b['proj2d_5px']:.1f}% | {ci_text(ci['2d'][k])} | {a['fps']:.1f} | "
+            f"{b['fps']:.1f} |")
         rows.append({"obj_id": o, "windows": a["windows"], "add_before": a["add_0.1d"],
                      "add_after": b["add_0.1d"], "proj2d_before": a["proj2d_5px"],
                      "proj2d_after": b["proj2d_5px"], "fps_before": a["fps"],
                      "fps_after": b["fps"]})
     gs, ge = facts["grad_start"], facts["grad_end"]
     notes = [
-        f"DeepHMap++ (PG + CorrNet) of {run.name} before and after end-to-end fine-tuning of "
+        f"DeepHMap++ (PG + CorrNet) of {_rel(run)} before and after end-to-end fine-tuning of "
         f"its PG and five CorrNets, on lmo-tiny **{split}** (synthetic), oracle windows, "
         "through the unchanged back-end. diff: after - before in points, its 95% "
         "paired-bootstrap interval over the same windows; * where it excludes 0. FPS: false "
@@ -209,9 +209,8 @@ def table(split: str, run: Path, tuned: Path, data: Path, facts: dict, out: Path
         "objects'; its interval pools every window.",
         "",
         f"Training: {facts['steps']} steps of {facts['windows_per_step']} windows (4 of each "
-        f"object), {facts['ms_per_step']:.0f} ms a step on the 2-core CPU (nothing else "
-        f"running beside it is not guaranteed: see the closing note), {facts['train_s'] / 60:.1f} "
-        f"min in all; best checkpoint by val_dlt_5px, the loop's val score (the DLT's corners "
+        f"object), {facts['ms_per_step']:.0f} ms a step (the median of the log's intervals) "
+        f"on the 2-core CPU, {facts['train_s'] / 60:.1f} min in all with the evaluations; best checkpoint by val_dlt_5px, the loop's val score (the DLT's corners "
         f"within 5 window px): {_fmt(facts['val_start'])} before, "
         f"{_fmt(facts['best_eval'])} at step {facts['best_step']} (the exported one).",
         "",
@@ -234,6 +233,11 @@ def table(split: str, run: Path, tuned: Path, data: Path, facts: dict, out: Path
     title = f"End-to-end fine-tuning of DeepHMap++ ({split}, synthetic)"
     cmd = COMMAND if split == "test" else f"{COMMAND} --split {split}"
     return write(name, title, cmd, "\n".join(lines), notes, rows, fig, out)
+
+
+def _rel(path) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
 
 
 def _fmt(m: dict) -> str:

@@ -5,8 +5,8 @@ toolbox's) of DeepHMap and DeepHMap++, and their means. Writes docs/tables/ycbv[
     python experiments/table_ycbv.py [--split val|test] [--run zoo/lmo-tiny]
 
 Data: `hmapjax synth --preset ycbv-tiny --seed 0` (runs/zoo-work/ycbv-tiny, made when
-absent): 8 library objects (can and eggbox symmetric, in models_info.json), 4 test and 4 val
-scenes (20 and 8 frames), each a video of a table-top pack of 5-7 of them with the light
+absent): 8 library objects (can and eggbox symmetric, in models_info.json), 8 test and 8 val
+scenes (12 and 6 frames), each a video of a table-top pack of 5-7 of them with the light
 turning along it.
 
 The stages are the shipped zoo/lmo-tiny's, trained on lmo-tiny (objects 1-5), not on
@@ -29,6 +29,50 @@ from zoo_eval import DEFAULT_RUN, OUT, ci_text, evaluate, intervals, write
 METHODS = ("deephmap", "deephmappp")
 PRESET = "ycbv-tiny"
 COMMAND = "python experiments/table_ycbv.py"
+SYMMETRIC = (6, 8)
+"""can and eggbox: the preset's symmetric objects, whose stages the zoo lacks (--train)."""
+RUN = zoo_exp.WORK / "ycbv-run"
+"""--train's run folder: the zoo's stages and those of SYMMETRIC trained on ycbv-tiny."""
+
+
+def train_symmetric(data: Path, objects=SYMMETRIC, work: Path = zoo_exp.WORK,
+                    log=print) -> Path:
+    """Stage 1 (heatmap.py:fast, as the zoo's) and CorrNet (corrnet.py:cc-small, the zoo's
+    steps) of each of `objects` on ycbv-tiny's train split (10 LM-like frames an object),
+    in work/ycbv-train (resumable; finished stages reused); then RUN: the zoo's stages
+    copied (the zoo's PG serves every object) with these beside them and the dataset's
+    models_info.json."""
+    import shutil
+
+    from demo import _train
+
+    from hmapjax.bop.write import atomic_write
+
+    out = work / "ycbv-train"
+    for obj in objects:
+        _train("heatmap.py:fast", [
+            f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
+            f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",
+            "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)"],
+            out / "stage1" / f"obj_{obj:06d}", log)
+        _train("corrnet.py:cc-small", [
+            f"--config.corrnet.obj_id={obj}", f"--config.corrnet.dataset={data}",
+            f"--config.steps={zoo_exp.CORRNET_STEPS}", "--config.eval_every=1000",
+            "--config.ckpt_every=1000"], out / "corrnet" / f"obj_{obj:06d}", log)
+    if RUN.exists():
+        shutil.rmtree(RUN)
+    zoo = Path(DEFAULT_RUN)
+    for part in ("stage1", "grouping", "corrnet"):
+        shutil.copytree(zoo / part, RUN / part)
+    for obj in SYMMETRIC:
+        for part in ("stage1", "corrnet"):
+            src = out / part / f"obj_{obj:06d}"
+            if src.is_dir():
+                shutil.copytree(src, RUN / part / src.name,
+                                ignore=shutil.ignore_patterns(".lock"))
+    info = (data / "models" / "models_info.json").read_bytes()
+    atomic_write(RUN / "models_info.json", lambda f: f.write(info))
+    return RUN
 
 
 def ycbv_dataset(work: Path = zoo_exp.WORK) -> Path:
@@ -129,8 +173,17 @@ def run(split: str = "test", run_dir=DEFAULT_RUN, out: Path = OUT, log=print) ->
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--split", choices=("val", "test"), default="test")
-    ap.add_argument("--run", dest="run_dir", default=str(DEFAULT_RUN))
-    run(**vars(ap.parse_args(argv)))
+    ap.add_argument("--run", dest="run_dir", default=None,
+                    help="default: zoo/lmo-tiny, or with --train the run it assembles")
+    ap.add_argument("--train", action="store_true",
+                    help="first train stage 1 and CorrNet of objects 6 and 8 on ycbv-tiny")
+    ap.add_argument("--objects", type=int, nargs="+", default=list(SYMMETRIC),
+                    help=argparse.SUPPRESS)  # one object a process, to train two at once
+    args = ap.parse_args(argv)
+    run_dir = args.run_dir or str(DEFAULT_RUN)
+    if args.train:
+        run_dir = args.run_dir or str(train_symmetric(ycbv_dataset(), args.objects))
+    run(args.split, run_dir)
     return 0
 
 

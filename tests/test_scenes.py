@@ -445,6 +445,6 @@ def test_ycbv_scenes_are_videos_of_a_subset_with_the_light_turning():
     assert scenes._n_slots(p, 8) == 7
     m = scenes.manifest_of(p, 0)["preset"]
     assert (m["scenes"], m["objects_per_scene"], m["light_change"], m["pack_width"]) == (
-        4, [5, 7], 3.0, 0.15)
+        8, [5, 7], 3.0, 0.15)
     plain = scenes.manifest_of(PRESETS["lmo-tiny"], 0)["preset"]
     assert not {"scenes", "objects_per_scene", "light_change", "pack_width"} & set(plain)

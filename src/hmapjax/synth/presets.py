@@ -84,11 +84,12 @@ PRESETS = {
     # YCB-V-like (synthetic): table-top clutter of more objects (8 of the library, the two
     # symmetric ones among them: can, eggbox), a video per scene with the light changing,
     # lower views and a tighter pack than LM-O-like frames (stronger occlusion)
-    # (mean visib_fract of the test instances 0.64 over 8 layouts, LM-O-like lmo-tiny's 0.78:
-    # experiments/table_ycbv.py reports its own)
-    "ycbv-tiny": Preset("ycbv-tiny", "ycbv", 8, train_frames=1, test_frames=20,
+    # (8 scenes a split: a split's occlusion is its few layouts'; with 4, seed 0's test
+    # scenes had a mean visib_fract of 0.81 and its val ones 0.54; experiments/table_ycbv.py
+    # reports it)
+    "ycbv-tiny": Preset("ycbv-tiny", "ycbv", 8, train_frames=10, test_frames=12,
                         elevation=(5.0, 30.0), distance=(650.0, 1000.0), distractors=(1, 2),
-                        val_frames=8, motion=2.0, scenes=4, objects_per_scene=(5, 7),
+                        val_frames=6, motion=2.0, scenes=8, objects_per_scene=(5, 7),
                         light_change=3.0, pack_width=0.15),
     "ycbv": Preset("ycbv", "ycbv", None, train_frames=50, test_frames=150,
                    elevation=(5.0, 30.0), distance=(650.0, 1000.0), val_frames=60,
