@@ -2,7 +2,7 @@
 ycbv-tiny: per object the ADD-S AUC and the ADD(-S) AUC (VOCap over [0, 0.1 m], the YCB-Video
 toolbox's) of DeepHMap and DeepHMap++, and their means. Writes docs/tables/ycbv[_val].*.
 
-    python experiments/table_ycbv.py [--split val|test] [--run zoo/lmo-tiny]
+    python experiments/table_ycbv.py [--train] [--split val|test] [--run RUN]
 
 Data: `hmapjax synth --preset ycbv-tiny --seed 0` (runs/zoo-work/ycbv-tiny, made when
 absent): 8 library objects (can and eggbox symmetric, in models_info.json), 8 test and 8 val
@@ -10,9 +10,11 @@ scenes (12 and 6 frames), each a video of a table-top pack of 5-7 of them with t
 turning along it.
 
 The stages are the shipped zoo/lmo-tiny's, trained on lmo-tiny (objects 1-5), not on
-ycbv-tiny's own frames: this is a transfer to stronger occlusion, clutter of unseen objects
-and changing light, and the objects without a stage 1 (6-8, both symmetric ones among
-them) are listed as not evaluated. The paper's YCB-V nets are trained on YCB-V.
+ycbv-tiny's own frames: a transfer to stronger occlusion, clutter of unseen objects and
+changing light (the paper's YCB-V nets train on YCB-V). `--train` first trains stage 1
+(heatmap.py:fast) and a CorrNet (corrnet.py:cc-small) of the two symmetric objects (6 can,
+8 eggbox) on ycbv-tiny's train split (~16 + 3 min each on the 2 cores, two at a time) and
+scores the zoo's stages with them (runs/zoo-work/ycbv-run; object 7 has none).
 Also reported: the test instances' mean visib_fract (the occlusion level, beside lmo-tiny's)
 and ADD(-S) 0.1 d / 2-D 5 px with paired intervals.
 """
@@ -94,6 +96,17 @@ def visibility(root: Path, split: str) -> tuple[float, float, int]:
     return float(np.mean(v)), float(np.mean(np.asarray(v) < 0.5)), len(v)
 
 
+def _trained_on(run_dir, objects) -> str:
+    """'lmo-tiny: [1, 2], ycbv-tiny: [6]': each object's stage-1 dataset (its run config)."""
+    from hmapjax import runs
+
+    by: dict = {}
+    for o in objects:
+        cfg = runs.read_config(Path(run_dir) / "stage1" / f"obj_{o:06d}")
+        by.setdefault(Path(cfg["heatmap"]["dataset"]).name, []).append(o)
+    return ", ".join(f"{k} objects {v}" for k, v in by.items())
+
+
 def _rel(path) -> str:
     p = Path(path).resolve()
     return str(p.relative_to(zoo_exp.REPO)) if p.is_relative_to(zoo_exp.REPO) else str(p)
@@ -147,10 +160,11 @@ def run(split: str = "test", run_dir=DEFAULT_RUN, out: Path = OUT, log=print) ->
         f"Occlusion: the {split} instances' mean visib_fract is {mv:.2f}, {100 * low:.0f}% of "
         f"{n} below 0.5{lmo_line}.",
         "",
-        f"Not evaluated (no stage 1 in the run, trained on lmo-tiny's objects 1-5): objects "
-        f"{missing}; symmetric objects of the preset: {sym}. The stages were not trained on "
-        f"{PRESET}'s frames: a transfer, not the paper's protocol (its YCB-V nets train on "
-        "YCB-V).",
+        f"Stage 1 trained on: {_trained_on(run_dir, ev.objects)}; the PG is the zoo's "
+        "(trained on objects 1-5's heatmaps) for every object, the CorrNets one per box. "
+        f"Not evaluated (no stage 1 in the run): objects {missing}; symmetric objects of "
+        f"the preset: {sym}. Stages trained on lmo-tiny are a transfer here, not the "
+        "paper's protocol (its YCB-V nets train on YCB-V).",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     objs = [r for r in out_rows if r["obj_id"] != "mean"]
