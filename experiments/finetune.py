@@ -210,8 +210,9 @@ def table(split: str, run: Path, tuned: Path, data: Path, facts: dict, out: Path
         "",
         f"Training: {facts['steps']} steps of {facts['windows_per_step']} windows (4 of each "
         f"object), {facts['ms_per_step']:.0f} ms a step (the median of the log's intervals) "
-        f"on the 2-core CPU, {facts['train_s'] / 60:.1f} min in all with the evaluations; best checkpoint by val_dlt_5px, the loop's val score (the DLT's corners "
-        f"within 5 window px): {_fmt(facts['val_start'])} before, "
+        f"on the 2-core CPU, {facts['train_s'] / 60:.1f} min in all with the evaluations; "
+        "best checkpoint by val_dlt_5px, the loop's val score (the DLT's corners within 5 "
+        f"window px): {_fmt(facts['val_start'])} before, "
         f"{_fmt(facts['best_eval'])} at step {facts['best_step']} (the exported one).",
         "",
         "Gradient norm of the loss on one batch of 20 windows, per stage: "
