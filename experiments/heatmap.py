@@ -66,7 +66,14 @@ augmentation), the benchmark's baseline: on its plateau at 1700 steps (28 px).
 paper-fast: the fast recipe's choices on the `paper` hourglass (for the accelerator run,
 benchmarks/device/run.sh, which fits its steps to the time it has).
 
-args: tiny | fast | demo | demo-s5 | paper | paper-fast | test (a few steps, for the tests).
+wide: the fast recipe continued from a trained stage 1 (heatmap.init_from, set by the
+caller: experiments/stage1_wide.py) for WIDE_STEPS steps on crops whose windows are off
+like the search's boxes (WIDE_SCALE_JITTER, WIDE_SHIFT_JITTER; issue 19), Adam
+WIDE_LR with a short warm-up: a run's stage1_search/ net (heatmap.windows="search"),
+which detection mode uses for the search's windows.
+
+args: tiny | fast | demo | demo-s5 | paper | paper-fast | wide | test (a few steps, for the
+tests).
 """
 
 import ml_collections
@@ -74,7 +81,7 @@ import ml_collections
 from hmapjax.train.config import choose_arg, default_config, warmup_cosine
 from hmapjax.train.heatmap_task import heatmap_defaults
 
-ARGS = ("tiny", "fast", "demo", "demo-s5", "paper", "paper-fast", "test")
+ARGS = ("tiny", "fast", "demo", "demo-s5", "paper", "paper-fast", "wide", "test")
 
 
 def get_config(arg=None):
@@ -93,8 +100,13 @@ def get_config(arg=None):
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 1700, 100, 1700, 850
         c.optimizer.learning_rate = 3e-3
         c.heatmap.fg_weight = 10.0
-    elif arg in ("fast", "demo", "paper-fast"):
+    elif arg in ("fast", "demo", "paper-fast", "wide"):
         fast_recipe(c)
+        if arg == "wide":
+            c.heatmap.scale_jitter, c.heatmap.shift_jitter = WIDE_SCALE_JITTER, WIDE_SHIFT_JITTER
+            c.heatmap.windows = "search"
+            warmup_cosine(c, WIDE_LR, 50, 0.05)
+            c.steps, c.eval_every, c.ckpt_every = WIDE_STEPS, 500, 500
         if arg == "demo":
             c.steps = DEMO_STEPS
             c.log_every, c.eval_every, c.ckpt_every = 100, DEMO_STEPS, DEMO_STEPS // 2
@@ -132,6 +144,18 @@ report states the effective values (scales.describe)."""
 
 
 FAST_STEPS = 5000
+WIDE_SCALE_JITTER = (1.2, 1.95)
+"""`wide`: the window side 0.8-1.3x DEFAULT_SCALE's (the `fast` crops: 0.9-1.1x). The
+search's boxes on lmo-tiny test after the refiner are 0.90 / 1.03 / 1.21x the GT box's size
+(10th / 50th / 90th percentile; docs/results.md), and a window 1.2x too large cost the
+`fast` stage 1 24 points of 2-D 5 px on val (docs/tables/window_sensitivity_val.md)."""
+WIDE_SHIFT_JITTER = 0.12
+"""`wide`: the centre within +-12% of the side per axis (`fast`: 5%); the search's centres
+are off 2 / 5 / 14% of the side (10th / 50th / 90th percentile, test)."""
+WIDE_STEPS = 1500
+WIDE_LR = 1e-3
+"""`wide` continues a trained net: a third of `fast`'s 3e-3 peak, 1500 steps (~3 min an
+object at ~10 steps/s on 2 cores)."""
 """`fast`: ~500 s at the cpu net's ~10 steps/s on 2 cores (the benchmark's 600 s row)."""
 DEMO_STEPS = 2400
 """`demo`: ~270 s on 2 cores (the benchmark's lmo-tiny `fast` curve stood at 5.5 px val

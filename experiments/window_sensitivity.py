@@ -10,13 +10,16 @@ windows as always (square, DEFAULT_SCALE x the longer side); and the search's ow
 instances: 2-D 5 px of DeepHMap and DeepHMap++ with a paired-bootstrap interval. Stage 1
 was trained with the window side at 1.35-1.65 x the box (DEFAULT_SCALE = 1.5, +-10%) and
 its centre within +-5% of the side (data/crops.py CropConfig), so this is how far outside
-that range its accuracy holds. Writes docs/tables/window_sensitivity_<split>.{md,csv,png}.
+that range its accuracy holds: every window goes through the run's stage1/ nets, also
+where the run has stage1_search/ ones for the search's windows (experiments/stage1_wide.py
+scores those). Writes docs/tables/window_sensitivity_<split>.{md,csv,png}.
 A development study: it scores val (~10 min on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -59,6 +62,7 @@ def run(run_dir=DEFAULT_RUN, split: str = "val", data: Path | None = None, out: 
     data = Path(data) if data is not None else dataset("lmo-tiny")
     est = Estimator.from_run(run_dir, models_info=bop.load_models_info(
         data / "models" / "models_info.json"))
+    est = dataclasses.replace(est, stage1_search={})  # the stage1 nets for every window
 
     def score(windows):
         ev = harness.evaluate(run_dir, data, split, methods=list(METHODS), timings=False,

@@ -147,3 +147,55 @@ def test_curricula_ramp_linearly_to_their_end():
     got = [float(_ramp(jnp.int32(s), 100)) for s in (0, 25, 100, 500)]
     np.testing.assert_allclose(got, [1.0, 0.75, 0.0, 0.0])
     assert float(_ramp(jnp.int32(7), 0)) == 0.0
+
+
+def test_window_jitter_spans_its_configured_range():
+    """CropConfig's jitter, by its closed form: side / the tight square box's side is
+    U(scale_jitter) and the centre moves U(-shift, shift) x side per axis."""
+    from hmapjax.data.crops import CropConfig, _jittered_box
+
+    cfg = CropConfig(scale_jitter=(1.2, 1.95), shift_jitter=0.12)
+    bbox = jnp.array([100.0, 50.0, 40.0, 80.0])  # x, y, w, h: square side 80 about (120, 90)
+    boxes = np.asarray(jax.vmap(lambda k: _jittered_box(k, bbox, cfg))(
+        jax.random.split(jax.random.PRNGKey(0), 4000)))
+    ratio = boxes[:, 2] / 80.0
+    assert ratio.min() >= 1.2 - 1e-5 and ratio.max() <= 1.95 + 1e-5
+    assert ratio.min() < 1.21 and ratio.max() > 1.94  # the whole range, not a part of it
+    np.testing.assert_allclose(boxes[:, 2], boxes[:, 3])
+    shift = (boxes[:, :2] + 0.5 * (boxes[:, 2:] - 1.0) - (bbox[:2] + 0.5 * (80.0 - 1.0)
+                                                          + np.array([-20.0, 0.0]))) / boxes[:, 2:]
+    assert np.abs(shift).max() <= 0.12 + 1e-5 and np.abs(shift).max() > 0.119
+
+
+def test_wide_crops_and_init_from_a_trained_run(lmo_tiny, tmp_path):
+    """heatmap.scale_jitter / shift_jitter reach the crop pool (its own cache file), and
+    heatmap.init_from starts the net at that run's parameters; another net is refused."""
+    import heatmap
+
+    from hmapjax import runs
+    from hmapjax.models.hourglass import Hourglass
+    from hmapjax.train.heatmap_task import HeatmapTask, pool_file
+
+    c = heatmap.get_config("test")
+    src = tmp_path / "src"  # an exported run of the same net, other parameters than Rngs(0)'s
+    source = Hourglass(HeatmapTask(c).net, rngs=nnx.Rngs(7))
+    runs.export_model(source, 6, json.loads(c.to_json()), src, dtype="float32")
+    assert pool_file(c.heatmap, 64).endswith("_seed0_canon.npz")  # the defaults' old name
+    c.heatmap.dataset, c.heatmap.synth_preset, c.heatmap.obj_id = str(lmo_tiny), "", 3
+    c.heatmap.synthetic_fraction = 0.0
+    c.heatmap.scale_jitter, c.heatmap.shift_jitter = (1.2, 1.95), 0.12
+    c.heatmap.init_from = str(src)
+    task = HeatmapTask(c)
+    task.prepare(c, tmp_path / "wide")
+    assert [p.name for p in (tmp_path / "wide").glob("crop_pool_*.npz")] == [
+        "crop_pool_obj3_64px_16_syn0_roll180_seed0_canon_scale1.2-1.95_shift0.12.npz"]
+    got = jax.tree.leaves(nnx.state(task.init_model(c, nnx.Rngs(0)), nnx.Param))
+    want = jax.tree.leaves(nnx.state(source, nnx.Param))
+    fresh = jax.tree.leaves(nnx.state(Hourglass(task.net, rngs=nnx.Rngs(0)), nnx.Param))
+    assert len(got) == len(want) > 0
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    assert sum(not np.array_equal(w, f) for w, f in zip(want, fresh, strict=True)) > len(want) // 3
+    c.heatmap.model = "cpu"
+    with pytest.raises(ValueError, match="init_from=.*src: its net is not this config's"):
+        HeatmapTask(c).init_model(c, nnx.Rngs(0))

@@ -173,6 +173,43 @@ def test_predict_cuts_the_oracle_windows_and_searches_the_frame(demo_run, lmo_ti
         est.predict(rgb, im.K, [5], boxes={5: g.info.bbox_obj})
 
 
+def test_the_search_windows_go_through_the_runs_stage1_search_net(demo_run, lmo_tiny):
+    """predict_frames sends the frames whose window the search found through the object's
+    stage1_search net and the frames with a given box through its stage1 net, each frame's
+    result that of an estimator with that net alone, in frame order."""
+    from functools import partial
+
+    import jax
+    from flax import nnx
+
+    from hmapjax.models.hourglass import Hourglass
+    from hmapjax.pipeline import backend as be
+    from hmapjax.pipeline.estimator import Estimator
+
+    est = Estimator.from_run(demo_run[0])
+    s1 = est.stage1[2]
+    other = dataclasses.replace(s1, net=be.Net.of(Hourglass(s1.net.config, rngs=nnx.Rngs(5)),
+                                                   s1.net.config))
+    both = dataclasses.replace(est, stage1_search={2: other})
+    alone = dataclasses.replace(est, stage1={2: other})
+    sdir, im, _, g = next(bop.iter_instances(lmo_tiny, "test", 2, 0.1))
+    rgb, box = bop.load_image(sdir, im.im_id), np.asarray(g.info.bbox_obj, np.float64)
+    key = jax.random.PRNGKey(0)
+    run = partial(Estimator.predict_frames, images=[rgb] * 3, K=im.K, obj_id=2,
+                  methods=["max-dlt"], key=key)
+    got = run(both, boxes=[None, box, None], searched=[(box, 1.0), None, (box, 1.0)])
+    given = run(est, boxes=[box] * 3)["max-dlt"]
+    searched = run(alone, boxes=[box] * 3)["max-dlt"]
+    assert not np.allclose(given["t"][0], searched["t"][0], atol=1.0)  # the nets differ
+    for i, ref in ((0, searched), (1, given), (2, searched)):
+        np.testing.assert_allclose(got["max-dlt"]["t"][i], ref["t"][i], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(got["max-dlt"]["R"][i], ref["R"][i], atol=1e-5)
+    win, A = est.windows(rgb, im.K, 2, [box])
+    np.testing.assert_array_equal(both.heatmaps(2, win, A, searched=True)[0],
+                                  alone.heatmaps(2, win, A)[0])
+    np.testing.assert_array_equal(both.heatmaps(2, win, A)[0], est.heatmaps(2, win, A)[0])
+
+
 @pytest.mark.slow
 def test_sliding_window_search_stays_in_the_frame(demo_run, lmo_tiny):
     # no box: windows of the object's size at three depths over the whole frame (~1 min)

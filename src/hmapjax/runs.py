@@ -378,16 +378,18 @@ def restore_params(workdir, *, task: str | None = None, best: bool = False) -> R
 # -- a run folder of stages --------------------------------------------------------------------
 
 def find_stages(run_dir) -> dict:
-    """{'stage1': {obj_id: workdir}, 'grouping': workdir, 'corrnet': [workdir, ...],
-    'corrnet_nocc': [...]} (one CorrNet per object box) of the train workdirs (holding
-    config.json and checkpoints/ or params.npz) one or two levels under run_dir, classified by task
-    (corrnet by corrnet.correlation). A folder named obj_XXXXXX whose config is another
+    """{'stage1': {obj_id: workdir}, 'stage1_search': {obj_id: workdir} (config
+    heatmap.windows "search": the nets for the search's windows), 'grouping': workdir,
+    'corrnet': [workdir, ...], 'corrnet_nocc': [...]} (one CorrNet per object box) of the
+    train workdirs (holding config.json and checkpoints/ or params.npz) one or two levels
+    under run_dir, classified by task (stage 1 by heatmap.windows, corrnet by
+    corrnet.correlation). A folder named obj_XXXXXX whose config is another
     object's is a ValueError; later duplicate stage-1 / grouping runs warn and are
     ignored (Estimator keeps the first CorrNet of each box)."""
     root = Path(run_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"run folder {root} does not exist")
-    found: dict = {"stage1": {}}
+    found: dict = {"stage1": {}, "stage1_search": {}}
     for cfg_path in sorted(list(root.glob(f"*/{CONFIG}")) + list(root.glob(f"*/*/{CONFIG}"))):
         wd = cfg_path.parent
         if not is_stage(wd):
@@ -407,11 +409,16 @@ def find_stages(run_dir) -> dict:
                 raise ValueError(f"{wd}: the folder is named for object {int(named.group(1))} "
                                  f"but its config.json trains object {obj} (heatmap.obj_id); "
                                  f"rename the folder obj_{obj:06d} or fix the config")
-            if obj in found["stage1"]:
-                warnings.warn(f"{wd}: a second stage-1 run of object {obj}, ignored",
+            windows = cfg["heatmap"].get("windows", "oracle")
+            if windows not in ("oracle", "search"):
+                raise RunError(f"{wd / CONFIG}: heatmap.windows={windows!r} is neither "
+                               f"'oracle' nor 'search'")
+            kind = "stage1" if windows == "oracle" else "stage1_search"
+            if obj in found.setdefault(kind, {}):
+                warnings.warn(f"{wd}: a second {kind} run of object {obj}, ignored",
                               stacklevel=2)
                 continue
-            found["stage1"][obj] = wd
+            found[kind][obj] = wd
         elif task == "corrnet":  # one per object box: a list
             name = "corrnet" if cfg["corrnet"].get("correlation", True) else "corrnet_nocc"
             obj = int(cfg["corrnet"].get("obj_id", 0) or 0)

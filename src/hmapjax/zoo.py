@@ -64,7 +64,8 @@ def export_stages(src, dest, extra=None, log=print, models_info=None,
 
     src, dest = Path(src), Path(dest)
     found = runs.find_stages(src)
-    stages = [*found["stage1"].values(), *([found["grouping"]] if "grouping" in found else []),
+    stages = [*found["stage1"].values(), *found["stage1_search"].values(),
+              *([found["grouping"]] if "grouping" in found else []),
               *found.get("corrnet", []), *found.get("corrnet_nocc", []),
               *([found["detector"]] if "detector" in found else []),
               *([found["refiner"]] if "refiner" in found else [])]

@@ -23,7 +23,10 @@ say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; w
 box, `search` finds one (pipeline/search.py, detection mode): the run's detector when it
 has one (a `detector/` workdir of task detector; its boxes then moved by the box refiner
 when there is a `refiner/` workdir), else stage 1's own coarse-to-fine sliding-window
-search; `search_window` is its best box and score.
+search; `search_window` is its best box and score. The search's windows go through the
+object's `stage1_search/obj_XXXXXX/` net when the run has one (task heatmap with
+heatmap.windows "search": trained on windows off like the search's boxes), else through
+its `stage1/` net.
 """
 
 from __future__ import annotations
@@ -43,8 +46,6 @@ from hmapjax.pipeline import hypotheses, search
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import REFERENCE_SIZE, describe
 
-STAGE_TASKS = {"stage1": "heatmap", "grouping": "grouping", "corrnet": "corrnet",
-               "corrnet_nocc": "corrnet", "detector": "detector", "refiner": "refiner"}
 BOX_TOL_MM = 0.01
 """A CorrNet serves an object when its box's mins and sizes equal the object's within this
 (mm): the values are copied from models_info.json, so they agree to rounding."""
@@ -84,6 +85,7 @@ class Estimator:
     refiner: be.Net | None = None  # the search's box refiner (models/refiner.py)
     refiner_heads: dict = field(default_factory=dict)  # obj_id -> its head
     search_config: search.SearchConfig = field(default_factory=search.SearchConfig)
+    stage1_search: dict[int, Stage1] = field(default_factory=dict)  # for the search's windows
 
     def scales(self, obj_id: int) -> str:
         """The effective pixel scales of obj_id's stages (scales.describe), for reports."""
@@ -94,28 +96,41 @@ class Estimator:
     @classmethod
     def from_workdirs(cls, stage1, grouping=None, corrnet=None, corrnet_nocc=None,
                       models_info=None, config: be.BackendConfig | None = None,
-                      detector=None, refiner=None) -> Estimator:
+                      detector=None, refiner=None, stage1_search=None) -> Estimator:
         """Restore the stages from their train workdirs. stage1: {obj_id: workdir}, or one
-        workdir (its config's heatmap.obj_id); corrnet / corrnet_nocc: a workdir or a list
-        of them (one per object box); detector / refiner: the search's detector and box
-        refiner workdirs.
+        workdir (its config's heatmap.obj_id); stage1_search: {obj_id: workdir} of the nets
+        for the search's windows (objects without one use their stage1 net); corrnet /
+        corrnet_nocc: a workdir or a list of them (one per object box); detector / refiner:
+        the search's detector and box refiner workdirs.
         models_info: {obj_id: ModelInfo} of the data to run on (default: the models of each
         stage-1 run's own dataset)."""
         if not isinstance(stage1, dict):
             cfg = runs.read_config(stage1)
             stage1 = {int(cfg["heatmap"]["obj_id"]): stage1}
-        s1, sources = {}, {}
+        s1, s1_search, sources = {}, {}, {}
         info = dict(models_info or {})
-        for obj_id, wd in stage1.items():
-            model, step, cfg = runs.restore_params(wd, task="heatmap")
-            hc = cfg["heatmap"]
-            s1[int(obj_id)] = Stage1(be.Net.of(model, model.config), int(hc["eval_patches"]),
-                                     hc["eval_mode"], str(wd), step, _sigma_at_128(hc, model),
-                                     str(hc.get("model", "")))
-            sources[f"stage1/obj_{int(obj_id):06d}"] = f"{wd} @ step {step}"
-            if int(obj_id) not in info:
-                root = Path(hc["dataset"])
-                info.update(bop.load_models_info(root / "models" / "models_info.json"))
+        for name, nets, wds in (("stage1", s1, stage1), ("stage1_search", s1_search,
+                                                          stage1_search or {})):
+            for obj_id, wd in wds.items():
+                model, step, cfg = runs.restore_params(wd, task="heatmap")
+                hc = cfg["heatmap"]
+                nets[int(obj_id)] = Stage1(be.Net.of(model, model.config),
+                                           int(hc["eval_patches"]), hc["eval_mode"], str(wd),
+                                           step, _sigma_at_128(hc, model),
+                                           str(hc.get("model", "")))
+                sources[f"{name}/obj_{int(obj_id):06d}"] = f"{wd} @ step {step}"
+                if int(obj_id) not in info:
+                    root = Path(hc["dataset"])
+                    info.update(bop.load_models_info(root / "models" / "models_info.json"))
+        unused = sorted(set(s1_search) - set(s1))
+        if unused:
+            raise ValueError(f"stage1_search nets of objects {unused} without a stage1 net "
+                             f"of theirs (every object needs one for given boxes)")
+        for o, s in s1_search.items():
+            if s.size != s1[o].size:
+                raise ValueError(f"{s.workdir}: a {s.size} px stage-1 net for the search's "
+                                 f"windows beside the {s1[o].size} px one of {s1[o].workdir}: "
+                                 f"one window size per object")
         pg = None
         if grouping is not None:
             model, step, _ = runs.restore_params(grouping, task="grouping")
@@ -147,7 +162,8 @@ class Estimator:
         det, channels = _search_stage(detector, "detector", sources)
         ref, heads = _search_stage(refiner, "refiner", sources)
         return cls(s1, info, pg, per_obj["corrnet"], per_obj["corrnet_nocc"],
-                   _pool_config(config, pools), sources, boxes, det, channels, ref, heads)
+                   _pool_config(config, pools), sources, boxes, det, channels, ref, heads,
+                   stage1_search=s1_search)
 
     @classmethod
     def from_run(cls, run_dir, models_info=None, config=None) -> Estimator:
@@ -167,7 +183,8 @@ class Estimator:
                 f"'heatmap'); nothing can run without one")
         return cls.from_workdirs(found["stage1"], found.get("grouping"), found.get("corrnet"),
                                  found.get("corrnet_nocc"), models_info, config,
-                                 found.get("detector"), found.get("refiner"))
+                                 found.get("detector"), found.get("refiner"),
+                                 found["stage1_search"])
 
     # -- what can run -----------------------------------------------------------------------
     def _has(self, name: str, obj_id: int) -> bool:
@@ -216,9 +233,10 @@ class Estimator:
         return (jnp.stack([o["image"] for o in out]),
                 jnp.stack([jnp.asarray(o["A"], jnp.float32) for o in out]))
 
-    def heatmaps(self, obj_id: int, windows, A, n_patches=None):
-        """Merged heatmaps at the back-end's size (W,128,128,8) and the matching maps A."""
-        s1 = self._stage1(obj_id)
+    def heatmaps(self, obj_id: int, windows, A, n_patches=None, searched: bool = False):
+        """Merged heatmaps at the back-end's size (W,128,128,8) and the matching maps A;
+        searched: the windows are the search's (its stage1_search net when there is one)."""
+        s1 = self._stage1(obj_id, searched)
         hm = merged_heatmaps(s1.net.graphdef, s1.net.state, windows,
                              n_patches or s1.n_patches, s1.net.config.patch_size, s1.mode)
         return to_backend_size(hm, A)
@@ -326,8 +344,19 @@ class Estimator:
             w, A = self.windows(image, K, obj_id, [np.asarray(box, np.float64)])
             wins.append(w)
             As.append(A)
-        hm, A = self.heatmaps(obj_id, jnp.concatenate(wins), jnp.concatenate(As))
-        hm = jax.block_until_ready(hm)
+        wins, As = jnp.concatenate(wins), jnp.concatenate(As)
+        by_search = np.array([b is None for b in boxes])
+        hm, A = [], []
+        for s in (False, True):  # each source's windows through its net, in frame order
+            idx = np.flatnonzero(by_search == s)
+            if idx.size:
+                h, a = self.heatmaps(obj_id, wins[idx], As[idx], searched=s)
+                hm.append(h)
+                A.append(a)
+        order = np.argsort(np.concatenate([np.flatnonzero(~by_search),
+                                           np.flatnonzero(by_search)]), kind="stable")
+        hm = jax.block_until_ready(jnp.concatenate(hm)[order])
+        A = jnp.concatenate(A)[order]
         times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
         corners = self.models_info[obj_id].corners
         Ks = np.broadcast_to(K, (len(wins), 3, 3))
@@ -338,10 +367,12 @@ class Estimator:
                     "score": np.asarray(r[m]["selection"]["score"]).mean(-1)}
                 for m in methods}
 
-    def _stage1(self, obj_id: int) -> Stage1:
+    def _stage1(self, obj_id: int, searched: bool = False) -> Stage1:
         if obj_id not in self.stage1:
             raise KeyError(f"no stage-1 model for object {obj_id} (have "
                            f"{sorted(self.stage1)})")
+        if searched and obj_id in self.stage1_search:
+            return self.stage1_search[obj_id]
         return self.stage1[obj_id]
 
 

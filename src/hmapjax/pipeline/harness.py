@@ -179,9 +179,11 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                              find=find)
         W = len(win.ids)
         A_win = jnp.asarray(win.A, jnp.float32)
-        jax.block_until_ready(est.heatmaps(obj_id, win.images[:8], A_win[:8]))  # compile
+        searched = windows == "search"  # the search's windows: its stage1_search net if any
+        jax.block_until_ready(est.heatmaps(obj_id, win.images[:8], A_win[:8],
+                                           searched=searched))  # compile
         t0 = time.perf_counter()
-        hm, A = est.heatmaps(obj_id, win.images, A_win)
+        hm, A = est.heatmaps(obj_id, win.images, A_win, searched=searched)
         hm = jax.block_until_ready(hm)
         s1_ms = 1e3 * (time.perf_counter() - t0) / W
         A_np = np.asarray(A, np.float64)

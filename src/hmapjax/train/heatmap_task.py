@@ -38,6 +38,10 @@ from hmapjax.pipeline.baselines import RANSAC_NAME
 from hmapjax.pipeline.stage1 import merged_heatmaps, to_backend_size
 from hmapjax.scales import SIGMA_PX, at_size
 
+WINDOWS = ("oracle", "search")
+"""config.heatmap.windows: the windows a stage-1 net serves (its run folder's stage1/ or
+stage1_search/)."""
+
 
 def heatmap_defaults() -> ml_collections.ConfigDict:
     """config.heatmap: model: hourglass_config name; arch: HourglassConfig fields that
@@ -47,6 +51,13 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
     obj_id: the object (stage 1 is object-specific, sec. 3.4); pool_size / pool_seed /
     synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper); max_inplane:
     the rendered crops' in-plane rotation range (deg, data.crops.CropConfig);
+    scale_jitter / shift_jitter: the crops' window side relative to the tight square box and
+    their centre shift as a fraction of the side (CropConfig: a detector's box error);
+    windows: the windows the net serves in a run folder (runs.find_stages): "oracle", given
+    boxes (a run's stage1/ folder), or "search", the search's boxes (stage1_search/, used
+    for those in detection mode; data/crops.py's jitter should match their errors);
+    init_from: a stage-1 run folder (trained or exported) whose parameters start the net
+    instead of a random init (fine-tuning; its net must be this config's; "" = none);
     canonical_symmetry: a symmetric object's targets from its canonical pose
     (geometry/symmetry.py; False: the raw GT pose's, ambiguous; CropConfig);
     patches_per_window: patches of one window in a batch (batch_size patches per step);
@@ -70,6 +81,8 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
         synth_preset="lm-tiny", synth_frames=30,
         synth_seed=0, obj_id=2, pool_size=2048, pool_seed=0, synthetic_fraction=0.5,
         max_inplane=180.0, canonical_symmetry=True,
+        scale_jitter=CropConfig.scale_jitter, shift_jitter=CropConfig.shift_jitter,
+        windows="oracle", init_from="",
         patches_per_window=8, sigma_at_128=SIGMA_PX, min_object_fraction=0.25, augment="default",
         fg_weight=0.0, crop_side=0, crop_steps=0, crop_spread=1.0, sigma_start_at_128=0.0,
         sigma_steps=0,
@@ -82,6 +95,8 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
 class HeatmapTask:
     def __init__(self, config):
         self.hc = config.heatmap
+        if self.hc.windows not in WINDOWS:
+            raise ValueError(f"config.heatmap.windows={self.hc.windows!r}: one of {WINDOWS}")
         self.net = hourglass.from_config(self.hc)
         if self.hc.corner_weight and not self.net.corner_head:
             raise ValueError("config.heatmap.corner_weight needs heatmap.arch.corner_head=True")
@@ -109,7 +124,9 @@ class HeatmapTask:
         else:
             cfg = CropConfig(size=size, synthetic_fraction=hc.synthetic_fraction,
                              max_inplane=hc.max_inplane,
-                             canonical_symmetry=bool(hc.canonical_symmetry))
+                             canonical_symmetry=bool(hc.canonical_symmetry),
+                             scale_jitter=tuple(float(v) for v in hc.scale_jitter),
+                             shift_jitter=float(hc.shift_jitter))
             pool = build_crop_pool(root, hc.obj_id, hc.pool_size, cfg, seed=hc.pool_seed,
                                    progress=config.progress)
             save_pool(path, pool)
@@ -123,7 +140,15 @@ class HeatmapTask:
                 self.eval_sets.append((f"{Path(ds).name + '/' if ds else ''}{split}", win))
 
     def init_model(self, config, rngs: nnx.Rngs):
-        return Hourglass(self.net, rngs=rngs)
+        if not self.hc.init_from:
+            return Hourglass(self.net, rngs=rngs)
+        from hmapjax import runs
+
+        start = runs.restore_params(self.hc.init_from, task="heatmap")
+        if hourglass.from_config(start.config["heatmap"]) != self.net:
+            raise ValueError(f"config.heatmap.init_from={self.hc.init_from}: its net is not "
+                             f"this config's (heatmap.model / heatmap.arch differ)")
+        return start.model
 
     # -- device side ----------------------------------------------------------------------
     def batch(self, config, key, step):
@@ -210,7 +235,17 @@ def pool_file(hc, size: int) -> str:
     """The crop pool's cache file name: every setting the pool depends on."""
     return (f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}_syn{hc.synthetic_fraction:g}"
             f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}"
-            f"{'_canon' if hc.canonical_symmetry else '_raw'}.npz")
+            f"{'_canon' if hc.canonical_symmetry else '_raw'}{_jitter_tag(hc)}.npz")
+
+
+def _jitter_tag(hc) -> str:
+    """The pool name's jitter part: empty at CropConfig's defaults (the names of the pools
+    built before the keys existed)."""
+    lo, hi = (float(v) for v in hc.get("scale_jitter", CropConfig.scale_jitter))
+    shift = float(hc.get("shift_jitter", CropConfig.shift_jitter))
+    if (lo, hi) == CropConfig.scale_jitter and shift == CropConfig.shift_jitter:
+        return ""
+    return f"_scale{lo:g}-{hi:g}_shift{shift:g}"
 
 
 def _ramp(step, steps):

@@ -1,0 +1,178 @@
+"""Stage 1 for the search's windows (issue 19): the zoo's stage 1 of objects 1-5 continued
+on crops whose windows are off like the search's boxes, scored beside it on the same
+instances in both modes.
+
+    python experiments/stage1_wide.py train            # ~3 min an object on 2 cores, resumable
+    python experiments/stage1_wide.py eval [--split val|test]
+    python experiments/stage1_wide.py export           # -> zoo/lmo-tiny/stage1_search/
+
+train: experiments/heatmap.py:wide (WIDE_* there: window side 0.8-1.3x the default, centre
+within +-12% of the side) from zoo/lmo-tiny/stage1/obj_N, on the zoo's lmo-tiny train split
+(experiments/zoo.py's data; made when absent), into WORK/wide-run/stage1_search/obj_N
+(heatmap.windows "search"); the run folder gets copies of every zoo stage beside it, so
+it is the zoo run plus the nets for the search's windows.
+eval: DeepHMap and DeepHMap++ on every instance >= 10% visible, with the GT boxes (oracle)
+and with the search's boxes (the zoo's detector and refiner), each with the zoo's stage 1
+and with the wide one (for oracle windows too, to see what the wider crops cost there):
+2-D 5 px and ADD(-S) 0.1 d, wide - zoo as paired-bootstrap intervals over the same
+instances. Writes docs/tables/stage1_wide_<split>.{md,csv,png}.
+export: the wide nets into zoo/lmo-tiny/stage1_search/obj_N (zoo.add_stage: float16, the
+manifest's hashes rewritten; the verify windows, oracle, are unchanged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+from zoo import OBJ_IDS, REPO, WORK, _timed, stage1_dir
+from zoo_eval import DEFAULT_RUN, OUT, ci_text, dataset, write
+
+METHODS = ("deephmap", "deephmappp")
+LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
+MODES = ("oracle", "search")
+METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
+ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
+              "models_info.json")
+RUN = WORK / "wide-run"
+COMMAND = "python experiments/stage1_wide.py"
+
+
+def search_dir(run: Path, obj: int) -> Path:
+    return run / "stage1_search" / f"obj_{obj:06d}"
+
+
+def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
+    """WORK/wide-run: the zoo's stages (copied) and stage1_search/ of every object, its
+    stage 1 continued with the `wide` recipe."""
+    from demo import _train
+
+    data = dataset("lmo-tiny", work)
+    run = work / RUN.name
+    for name in ZOO_STAGES:
+        src, dst = zoo_run / name, run / name
+        if not dst.exists():
+            run.mkdir(parents=True, exist_ok=True)
+            (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
+    for obj in OBJ_IDS:
+        over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
+                f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",
+                "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)",
+                f"--config.heatmap.init_from={stage1_dir(zoo_run, obj)}"]
+        _timed(work / "times", f"stage1_search/obj_{obj:06d}",
+               _train, "heatmap.py:wide", over, search_dir(run, obj), log)
+    return run
+
+
+def export(work: Path = WORK, dest: Path = DEFAULT_RUN, log=print) -> Path:
+    """The wide nets added to the zoo run dest as stage1_search/obj_N."""
+    from zoo import _git_commit, _train_s
+
+    from hmapjax import zoo
+
+    def extra(rel, wd):
+        return {**_train_s(work, rel, wd), "commit": _git_commit(),
+                "command": f"{COMMAND} train && {COMMAND} export"}
+
+    for obj in OBJ_IDS:
+        rel = f"stage1_search/obj_{obj:06d}"
+        path = zoo.add_stage(dest, search_dir(work / RUN.name, obj), rel, extra, log,
+                             relative_to=REPO)
+    return path
+
+
+def scores(run: Path, data: Path, split: str, wide: bool) -> dict:
+    """{(mode, method, metric): (N,) bool over every object's instances, objects in order}:
+    the zoo's stage 1 for every window (wide=False), or the run's stage1_search nets for
+    every window, oracle ones too (wide=True)."""
+    import dataclasses
+
+    from hmapjax import bop
+    from hmapjax.pipeline import harness
+    from hmapjax.pipeline.estimator import Estimator
+    from hmapjax.pipeline.report import correct
+
+    est = Estimator.from_run(run, models_info=bop.load_models_info(
+        data / "models" / "models_info.json"))
+    if wide:
+        assert sorted(est.stage1_search) == sorted(est.stage1), run
+        est = dataclasses.replace(est, stage1=est.stage1_search)
+    else:
+        est = dataclasses.replace(est, stage1_search={})
+    out = {}
+    for mode in MODES:
+        ev = harness.evaluate(run, data, split, methods=list(METHODS), timings=False,
+                              windows=mode, estimator=est, progress=True)
+        for m in METHODS:
+            for key in METRICS:
+                out[mode, m, key] = np.concatenate(
+                    [correct(ev, o, m, key)
+                     for o in sorted(ev.objects)])
+    return out
+
+
+def evaluate(split: str = "val", run: Path = RUN, out: Path = OUT, log=print) -> Path:
+    import matplotlib.pyplot as plt
+
+    from hmapjax.metrics import paired_bootstrap
+
+    data = dataset("lmo-tiny")
+    base, wide = scores(run, data, split, False), scores(run, data, split, True)
+    head = ["windows", "method", "metric", "instances", "zoo stage 1", "wide stage 1",
+            "wide - zoo [95% CI]"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
+    for mode in MODES:
+        for m in METHODS:
+            for key, label in METRICS.items():
+                a, b = base[mode, m, key], wide[mode, m, key]
+                ci = paired_bootstrap(a, b)
+                lines.append(f"| {mode} | {LABELS[m]} | {label} | {a.size} | "
+                             f"{100 * a.mean():.1f}% | {100 * b.mean():.1f}% | {ci_text(ci)} |")
+                rows.append({"windows": mode, "method": m, "metric": key, "n": a.size,
+                             "zoo": float(a.mean()), "wide": float(b.mean()),
+                             "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
+    notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
+             "instance >= 10% visible; the same instances in every row. zoo: zoo/lmo-tiny's "
+             "stage 1 (experiments/heatmap.py:fast) for every window; wide: it continued "
+             "with experiments/heatmap.py:wide (windows 0.8-1.3x the default side, centre "
+             "within +-12% of it) for every window, the GT boxes' too; every other stage is "
+             "the zoo's. search: the zoo's detector and refiner (absent calls count as "
+             "failures)."]
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    names = [f"{r['windows']}\n{LABELS[r['method']]}\n{METRICS[r['metric']]}" for r in rows]
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [100 * r["zoo"] for r in rows], 0.4, label="zoo stage 1")
+    ax.bar(x + 0.2, [100 * r["wide"] for r in rows], 0.4, label="wide stage 1")
+    ax.set_xticks(x, names, fontsize=6)
+    ax.set(ylabel="instances passing (%)",
+           title=f"Stage 1 trained on wider windows, lmo-tiny {split}")
+    ax.legend()
+    fig.tight_layout()
+    path = write(f"stage1_wide_{split}", f"Stage 1 on the search's windows, lmo-tiny {split}",
+                 COMMAND + " eval" + ("" if split == "val" else f" --split {split}"),
+                 "\n".join(lines), notes, rows, fig, out)
+    plt.close(fig)
+    log(path.read_text())
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("cmd", choices=("train", "eval", "export"))
+    ap.add_argument("--split", default="val")
+    args = ap.parse_args(argv)
+    if args.cmd == "train":
+        print(f"wrote {train()}")
+    elif args.cmd == "export":
+        print(f"wrote {export()}")
+    else:
+        evaluate(args.split)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
