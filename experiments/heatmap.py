@@ -144,13 +144,17 @@ report states the effective values (scales.describe)."""
 
 
 FAST_STEPS = 5000
-WIDE_SCALE_JITTER = (1.2, 1.95)
-"""`wide`: the window side 0.8-1.3x DEFAULT_SCALE's (the `fast` crops: 0.9-1.1x). The
-search's boxes on lmo-tiny test after the refiner are 0.90 / 1.03 / 1.21x the GT box's size
+WIDE_SCALE_JITTER = (1.25, 1.8)
+"""`wide`: the window side 0.83-1.2x DEFAULT_SCALE's (the `fast` crops: 0.9-1.1x). The
+search's boxes after the refiner are 0.90 / 1.03 / 1.21x the GT box's size on lmo-tiny test
 (10th / 50th / 90th percentile; docs/results.md), and a window 1.2x too large cost the
-`fast` stage 1 24 points of 2-D 5 px on val (docs/tables/window_sensitivity_val.md)."""
-WIDE_SHIFT_JITTER = 0.12
-"""`wide`: the centre within +-12% of the side per axis (`fast`: 5%); the search's centres
+`fast` stage 1 24 points of 2-D 5 px on val (docs/tables/window_sensitivity_val.md).
+Chosen on val (experiments/stage1_wide.py, docs/tables/stage1_wide_val.md and
+stage1_wider_val.md): search windows DeepHMap 2-D 5 px +4.3 [+1.8, +7.1] points over the
+`fast` net, DeepHMap++ +2.1 [-1.1, +5.7]; 0.8-1.3x with +-12% (`wider`) gave +3.9 and -0.4
+and cost 3.5-4.6 points on the GT boxes' windows (this one: 0.4-1.8, within noise)."""
+WIDE_SHIFT_JITTER = 0.08
+"""`wide`: the centre within +-8% of the side per axis (`fast`: 5%); the search's centres
 are off 2 / 5 / 14% of the side (10th / 50th / 90th percentile, test)."""
 WIDE_STEPS = 1500
 WIDE_LR = 1e-3

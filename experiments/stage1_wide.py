@@ -2,12 +2,12 @@
 on crops whose windows are off like the search's boxes, scored beside it on the same
 instances in both modes.
 
-    python experiments/stage1_wide.py train            # ~3 min an object on 2 cores, resumable
-    python experiments/stage1_wide.py eval [--split val|test]
+    python experiments/stage1_wide.py train [--variant wider]  # ~4 min an object, resumable
+    python experiments/stage1_wide.py eval [--split val|test] [--variant wider]
     python experiments/stage1_wide.py export           # -> zoo/lmo-tiny/stage1_search/
 
-train: experiments/heatmap.py:wide (WIDE_* there: window side 0.8-1.3x the default, centre
-within +-12% of the side) from zoo/lmo-tiny/stage1/obj_N, on the zoo's lmo-tiny train split
+train: experiments/heatmap.py:wide (WIDE_* there: window side 0.83-1.2x the default, centre
+within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N, on the zoo's lmo-tiny train split
 (experiments/zoo.py's data; made when absent), into WORK/wide-run/stage1_search/obj_N
 (heatmap.windows "search"); the run folder gets copies of every zoo stage beside it, so
 it is the zoo run plus the nets for the search's windows.
@@ -15,7 +15,7 @@ eval: DeepHMap and DeepHMap++ on every instance >= 10% visible, with the GT boxe
 and with the search's boxes (the zoo's detector and refiner), each with the zoo's stage 1
 and with the wide one (for oracle windows too, to see what the wider crops cost there):
 2-D 5 px and ADD(-S) 0.1 d, wide - zoo as paired-bootstrap intervals over the same
-instances. Writes docs/tables/stage1_wide_<split>.{md,csv,png}.
+instances. Writes docs/tables/stage1_<variant>_<split>.{md,csv,png}.
 export: the wide nets into zoo/lmo-tiny/stage1_search/obj_N (zoo.add_stage: float16, the
 manifest's hashes rewritten; the verify windows, oracle, are unchanged).
 """
@@ -38,6 +38,13 @@ METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
 ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
               "models_info.json")
 RUN = WORK / "wide-run"
+VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
+                                  "--config.heatmap.shift_jitter=0.12"]}
+"""The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
+within +-8%, the search's val errors' ~90th percentiles) and the alternative tried beside it
+on val, `wider` (0.8-1.3x, +-12%), in WORK/<variant>-run; `--variant` picks one."""
+JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
+          "wider": "windows 0.8-1.3x the default side, centre within +-12% of it"}
 COMMAND = "python experiments/stage1_wide.py"
 
 
@@ -45,13 +52,14 @@ def search_dir(run: Path, obj: int) -> Path:
     return run / "stage1_search" / f"obj_{obj:06d}"
 
 
-def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
+def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
+          log=print) -> Path:
     """WORK/wide-run: the zoo's stages (copied) and stage1_search/ of every object, its
     stage 1 continued with the `wide` recipe."""
     from demo import _train
 
     data = dataset("lmo-tiny", work)
-    run = work / RUN.name
+    run = work / f"{variant}-run"
     for name in ZOO_STAGES:
         src, dst = zoo_run / name, run / name
         if not dst.exists():
@@ -61,8 +69,10 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
         over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
                 f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",
                 "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)",
-                f"--config.heatmap.init_from={stage1_dir(zoo_run, obj)}"]
-        _timed(work / "times", f"stage1_search/obj_{obj:06d}",
+                f"--config.heatmap.init_from={stage1_dir(zoo_run, obj)}",
+                *VARIANTS[variant]]
+        _timed(work / "times", ("" if variant == "wide" else f"{variant}/")
+               + f"stage1_search/obj_{obj:06d}",
                _train, "heatmap.py:wide", over, search_dir(run, obj), log)
     return run
 
@@ -114,15 +124,17 @@ def scores(run: Path, data: Path, split: str, wide: bool) -> dict:
     return out
 
 
-def evaluate(split: str = "val", run: Path = RUN, out: Path = OUT, log=print) -> Path:
+def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: Path = OUT,
+             log=print) -> Path:
     import matplotlib.pyplot as plt
 
     from hmapjax.metrics import paired_bootstrap
 
     data = dataset("lmo-tiny")
+    run = work / f"{variant}-run"
     base, wide = scores(run, data, split, False), scores(run, data, split, True)
-    head = ["windows", "method", "metric", "instances", "zoo stage 1", "wide stage 1",
-            "wide - zoo [95% CI]"]
+    head = ["windows", "method", "metric", "instances", "zoo stage 1", f"{variant} stage 1",
+            f"{variant} - zoo [95% CI]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = []
     for mode in MODES:
@@ -137,23 +149,24 @@ def evaluate(split: str = "val", run: Path = RUN, out: Path = OUT, log=print) ->
                              "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
              "instance >= 10% visible; the same instances in every row. zoo: zoo/lmo-tiny's "
-             "stage 1 (experiments/heatmap.py:fast) for every window; wide: it continued "
-             "with experiments/heatmap.py:wide (windows 0.8-1.3x the default side, centre "
-             "within +-12% of it) for every window, the GT boxes' too; every other stage is "
-             "the zoo's. search: the zoo's detector and refiner (absent calls count as "
-             "failures)."]
+             f"stage 1 (experiments/heatmap.py:fast) for every window; {variant}: it "
+             f"continued with experiments/heatmap.py:wide ({JITTER[variant]}) for every "
+             "window, the GT boxes' too; every other stage is the zoo's. search: the zoo's "
+             "detector and refiner (absent calls count as failures)."]
     fig, ax = plt.subplots(figsize=(8, 3.6))
     names = [f"{r['windows']}\n{LABELS[r['method']]}\n{METRICS[r['metric']]}" for r in rows]
     x = np.arange(len(rows))
     ax.bar(x - 0.2, [100 * r["zoo"] for r in rows], 0.4, label="zoo stage 1")
-    ax.bar(x + 0.2, [100 * r["wide"] for r in rows], 0.4, label="wide stage 1")
+    ax.bar(x + 0.2, [100 * r["wide"] for r in rows], 0.4, label=f"{variant} stage 1")
     ax.set_xticks(x, names, fontsize=6)
     ax.set(ylabel="instances passing (%)",
            title=f"Stage 1 trained on wider windows, lmo-tiny {split}")
     ax.legend()
     fig.tight_layout()
-    path = write(f"stage1_wide_{split}", f"Stage 1 on the search's windows, lmo-tiny {split}",
-                 COMMAND + " eval" + ("" if split == "val" else f" --split {split}"),
+    path = write(f"stage1_{variant}_{split}",
+                 f"Stage 1 on the search's windows ({variant}), lmo-tiny {split}",
+                 COMMAND + " eval" + ("" if split == "val" else f" --split {split}")
+                 + ("" if variant == "wide" else f" --variant {variant}"),
                  "\n".join(lines), notes, rows, fig, out)
     plt.close(fig)
     log(path.read_text())
@@ -164,13 +177,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("cmd", choices=("train", "eval", "export"))
     ap.add_argument("--split", default="val")
+    ap.add_argument("--variant", choices=tuple(VARIANTS), default="wide")
     args = ap.parse_args(argv)
     if args.cmd == "train":
-        print(f"wrote {train()}")
+        print(f"wrote {train(variant=args.variant)}")
     elif args.cmd == "export":
         print(f"wrote {export()}")
     else:
-        evaluate(args.split)
+        evaluate(args.split, args.variant)
     return 0
 
 

@@ -13,13 +13,16 @@ places the window; the search again when the pose's score falls below min_score,
 leaves the frame, or there is no pose). Scored on the frames where the object is at least
 10% visible (BOP19's targets, as every table): ADD(-S) 0.1 d and 2-D 5 px of DeepHMap and
 DeepHMap++ (the pose carried is DeepHMap's), paired-bootstrap intervals, ms per frame after
-the first (compiling) one, and the share of frames the tracker re-detected.
+the first (compiling) one, and the share of frames the tracker re-detected. Every window
+goes through the run's stage1/ nets, the searched ones too (the table was measured before
+the run had stage1_search/ nets for the search's windows; docs/results.md, detection mode).
 Writes docs/tables/tracking[_val].{md,csv,png}.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -113,6 +116,7 @@ def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: 
     data = Path(data) if data is not None else video_dataset()
     est = Estimator.from_run(run_dir, models_info=bop.load_models_info(
         data / "models" / "models_info.json"))
+    est = dataclasses.replace(est, stage1_search={})  # the stage1 nets for every window
     models = bop.load_models(data / "models")
     configs = configs or variants(split)
     rows, pooled = [], {}
