@@ -357,7 +357,7 @@ def test_bop_results_rescored_from_the_files_match_results_csv(demo_run, lmo_tin
 
     made = {}
 
-    def targets(self, obj_id, windows, A, n_patches=None):  # stage 1's size: the windows'
+    def targets(self, obj_id, windows, A, n_patches=None, searched=False):  # stage 1 size
         if not made:
             size = windows.shape[1]
             made["win"] = win = oracle_windows(lmo_tiny, obj_id, "test", size=size)
