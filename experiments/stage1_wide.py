@@ -37,7 +37,6 @@ MODES = ("oracle", "search")
 METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
 ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
               "models_info.json")
-RUN = WORK / "wide-run"
 VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
                                   "--config.heatmap.shift_jitter=0.12"]}
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
@@ -46,6 +45,11 @@ on val, `wider` (0.8-1.3x, +-12%), in WORK/<variant>-run; `--variant` picks one.
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
           "wider": "windows 0.8-1.3x the default side, centre within +-12% of it"}
 COMMAND = "python experiments/stage1_wide.py"
+
+
+def run_dir(work: Path, variant: str) -> Path:
+    """The variant's run folder: the zoo's stages and its stage1_search/ nets."""
+    return work / f"{variant}-run"
 
 
 def search_dir(run: Path, obj: int) -> Path:
@@ -59,7 +63,7 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
     from demo import _train
 
     data = dataset("lmo-tiny", work)
-    run = work / f"{variant}-run"
+    run = run_dir(work, variant)
     for name in ZOO_STAGES:
         src, dst = zoo_run / name, run / name
         if not dst.exists():
@@ -89,7 +93,7 @@ def export(work: Path = WORK, dest: Path = DEFAULT_RUN, log=print) -> Path:
 
     for obj in OBJ_IDS:
         rel = f"stage1_search/obj_{obj:06d}"
-        path = zoo.add_stage(dest, search_dir(work / RUN.name, obj), rel, extra, log,
+        path = zoo.add_stage(dest, search_dir(run_dir(work, "wide"), obj), rel, extra, log,
                              relative_to=REPO)
     return path
 
@@ -119,8 +123,7 @@ def scores(run: Path, data: Path, split: str, wide: bool) -> dict:
         for m in METHODS:
             for key in METRICS:
                 out[mode, m, key] = np.concatenate(
-                    [correct(ev, o, m, key)
-                     for o in sorted(ev.objects)])
+                    [correct(ev, o, m, key) for o in sorted(ev.objects)])
     return out
 
 
@@ -131,7 +134,7 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
     from hmapjax.metrics import paired_bootstrap
 
     data = dataset("lmo-tiny")
-    run = work / f"{variant}-run"
+    run = run_dir(work, variant)
     base, wide = scores(run, data, split, False), scores(run, data, split, True)
     head = ["windows", "method", "metric", "instances", "zoo stage 1", f"{variant} stage 1",
             f"{variant} - zoo [95% CI]"]
