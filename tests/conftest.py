@@ -34,15 +34,32 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
+def _synth(*args: str) -> None:
+    """`hmapjax synth ARGS` in a subprocess with the caller's own XLA_FLAGS, not the suite's
+    -O0: rendering is bound by running its programs, not compiling them (lmo-tiny: 38 s
+    optimised against 83 s at -O0 on the 2-core CPU). The same bytes up to rare 1-level
+    rounding of a pixel; the annotations are identical."""
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-c", "import sys; from hmapjax import cli; "
+                    "sys.exit(cli.main(sys.argv[1:]))", "synth", *args],
+                   env={**os.environ, "XLA_FLAGS": _FLAGS}, check=True)
+
+
+@pytest.fixture(scope="session")
+def synth():
+    """A dataset fixture's maker: synth(*cli_args) runs `hmapjax synth` optimised (_synth)."""
+    return _synth
+
+
 @pytest.fixture(scope="session")
 def lmo_tiny(tmp_path_factory):
-    """`hmapjax synth --preset lmo-tiny --seed 3`, written once per test run (~25 s): under
+    """`hmapjax synth --preset lmo-tiny --seed 3` (_synth), written once per test run: under
     xdist in the run's shared temporary folder, by the first worker that asks while the
     others wait on a lock and then use it as it is (a marker file says it is finished).
     Tests read it and never change it."""
     import fcntl
-
-    from hmapjax import cli
 
     shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
     base = tmp_path_factory.getbasetemp()
@@ -53,8 +70,7 @@ def lmo_tiny(tmp_path_factory):
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if not done.exists():
-                assert cli.main(["synth", "--preset", "lmo-tiny", "--out", str(out),
-                                 "--seed", "3"]) == 0
+                _synth("--preset", "lmo-tiny", "--out", str(out), "--seed", "3")
                 done.touch()
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)

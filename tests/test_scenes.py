@@ -19,9 +19,9 @@ from hmapjax.synth.presets import PBR_SCENE_ID, PRESETS, SynthError
 
 
 @pytest.fixture(scope="module")
-def lm_tiny(tmp_path_factory):
+def lm_tiny(tmp_path_factory, synth):
     out = tmp_path_factory.mktemp("lm-tiny")
-    assert cli.main(["synth", "--preset", "lm-tiny", "--out", str(out), "--frames", "2"]) == 0
+    synth("--preset", "lm-tiny", "--out", str(out), "--frames", "2")
     return out
 
 
@@ -109,7 +109,8 @@ def _digest(folder):
     return h.hexdigest()
 
 
-def test_resume_regenerates_identical_scenes_and_hides_partial_ones(lm_tiny, monkeypatch):
+def test_resume_regenerates_identical_scenes_and_hides_partial_ones(lm_tiny, monkeypatch,
+                                                                    synth):
     scene = bop.scene_path(lm_tiny, "test", 2)
     before = _digest(scene)
     import shutil
@@ -130,8 +131,9 @@ def test_resume_regenerates_identical_scenes_and_hides_partial_ones(lm_tiny, mon
         cli.main(["synth", "--preset", "lm-tiny", "--out", str(lm_tiny), "--frames", "2"])
     assert not scene.exists()
     assert 2 not in bop.list_scenes(lm_tiny / "test")
-    monkeypatch.setattr(scenes, "write_image", real)
-    assert cli.main(["synth", "--preset", "lm-tiny", "--out", str(lm_tiny), "--frames", "2"]) == 0
+    # the resume as the fixture was made (its XLA flags: the same bytes, not only the same
+    # scene up to a pixel's rounding)
+    synth("--preset", "lm-tiny", "--out", str(lm_tiny), "--frames", "2")
     assert _digest(scene) == before
     assert not list((lm_tiny / "test").glob(".*"))
 
