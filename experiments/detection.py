@@ -239,12 +239,9 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
                 title="search boxes")
     fig.tight_layout()
     name = "detection" if split == SPLIT else f"detection_{split}"
-    path = write(name, f"Detection mode vs oracle windows, lmo-tiny {split}",
+    return write(name, f"Detection mode vs oracle windows, lmo-tiny {split}",
                  COMMAND + ("" if split == SPLIT else f" --split {split}"),
-                 "\n".join(lines), notes, rows, fig, out)
-    plt.close(fig)
-    log(path.read_text())
-    return path
+                 "\n".join(lines), notes, rows, fig, out, log=log)
 
 
 def main(argv=None) -> int:

@@ -150,11 +150,8 @@ def run(frames: int = FRAMES, work: Path = REPO / "runs" / "mesh_sets", out: Pat
     ax.set(xlabel="visib_fract", ylabel="test instances",
            title=f"lmo-tiny test (synthetic), {frames} frames per mesh set")
     ax.legend()
-    path = write("mesh_sets", "Occlusion of lmo-tiny with meshes of other sizes", COMMAND,
-                 "\n".join(lines), notes, rows, fig, out)
-    plt.close(fig)
-    log(path.read_text())
-    return path
+    return write("mesh_sets", "Occlusion of lmo-tiny with meshes of other sizes", COMMAND,
+                 "\n".join(lines), notes, rows, fig, out, log=log)
 
 
 def main(argv=None) -> int:

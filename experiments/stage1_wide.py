@@ -166,14 +166,11 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
            title=f"Stage 1 trained on wider windows, lmo-tiny {split}")
     ax.legend()
     fig.tight_layout()
-    path = write(f"stage1_{variant}_{split}",
+    return write(f"stage1_{variant}_{split}",
                  f"Stage 1 on the search's windows ({variant}), lmo-tiny {split}",
                  COMMAND + " eval" + ("" if split == "val" else f" --split {split}")
                  + ("" if variant == "wide" else f" --variant {variant}"),
-                 "\n".join(lines), notes, rows, fig, out)
-    plt.close(fig)
-    log(path.read_text())
-    return path
+                 "\n".join(lines), notes, rows, fig, out, log=log)
 
 
 def main(argv=None) -> int:

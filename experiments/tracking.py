@@ -184,12 +184,9 @@ def run(split: str = SPLIT, run_dir=DEFAULT_RUN, data: Path | None = None, out: 
     ax.legend(fontsize=8)
     fig.tight_layout()
     name = "tracking" if split == SPLIT else f"tracking_{split}"
-    path = write(name, f"Tracking vs per-frame detection, {PRESET} {split}",
+    return write(name, f"Tracking vs per-frame detection, {PRESET} {split}",
                  COMMAND + ("" if split == SPLIT else f" --split {split}"), "\n".join(lines),
-                 notes, rows + means, fig, out)
-    plt.close(fig)
-    log(path.read_text())
-    return path
+                 notes, rows + means, fig, out, log=log)
 
 
 def main(argv=None) -> int:

@@ -115,12 +115,9 @@ def run(run_dir=DEFAULT_RUN, split: str = "val", data: Path | None = None, out: 
     ax.set(ylabel="2-D 5 px (%)", title=f"Poses vs window placement, lmo-tiny {split}")
     ax.legend()
     fig.tight_layout()
-    path = write(f"window_sensitivity_{split}", f"Poses vs window placement, lmo-tiny {split}",
+    return write(f"window_sensitivity_{split}", f"Poses vs window placement, lmo-tiny {split}",
                  COMMAND + ("" if split == "val" else f" --split {split}"), "\n".join(lines),
-                 notes, rows, fig, out)
-    plt.close(fig)
-    log(path.read_text())
-    return path
+                 notes, rows, fig, out, log=log)
 
 
 def main(argv=None) -> int:

@@ -80,8 +80,9 @@ def ci_text(bs: dict) -> str:
 
 
 def write(name: str, title: str, command: str, table_md: str, notes: list[str],
-          rows: list[dict], fig, out: Path = OUT) -> Path:
-    """out/name.md (title, command, table, notes, the figure), name.csv (rows), name.png."""
+          rows: list[dict], fig, out: Path = OUT, log=None) -> Path:
+    """out/name.md (title, command, table, notes, the figure), name.csv (rows), name.png (the
+    figure, closed); log (if given) gets the markdown's text."""
     from hmapjax.pipeline.report import write_figure
     from hmapjax.runs import write_text
 
@@ -95,4 +96,6 @@ def write(name: str, title: str, command: str, table_md: str, notes: list[str],
     md = [f"# {title}", "", "```bash", command, "```", "", table_md, "", *notes, "",
           f"![{title}]({name}.png)", "", f"Rows: [{name}.csv]({name}.csv)."]
     write_text(out / f"{name}.md", "\n".join(md) + "\n")
+    if log is not None:
+        log("\n".join(md) + "\n")
     return out / f"{name}.md"
