@@ -12,13 +12,19 @@ step, Adam 2e-3 with 200 warm-up steps and a cosine, 3000 steps (~15 min on 2 co
 Scored on the val split: the median window-centre and log-scale errors before and after one
 refinement. The choice to refine once (SearchConfig.refine) and the gain in poses:
 `python experiments/detection.py --split val`.
+sharp: `fast` on 96 px windows (the same convolutions and schedule; its four 2x2 pools
+leave 6 x 6 cells for the dense layer, 64 wide instead of 128 so the net stays at fast's
+~190 k parameters, within the zoo's 20 MB), one pixel 1/96 of the window instead of 1/64:
+the refiner's residual errors (a median 0.04 of the side, 2.5 px at 64 px) are a few
+pixels.
+`python experiments/refiner_sharp.py` trains it and scores it against `fast` on val.
 test: 4 steps of batch 4 for the tests.
 """
 
 from hmapjax.train.config import choose_arg, default_config, warmup_cosine
 from hmapjax.train.refiner_task import refiner_defaults
 
-ARGS = ("fast", "test")
+ARGS = ("fast", "sharp", "test")
 
 
 def get_config(arg=None):
@@ -30,7 +36,9 @@ def get_config(arg=None):
     warmup_cosine(c, 2e-3, 200, 0.05)
     c.best_metric = "l1"
     c.best_mode = "min"
-    if arg == "fast":
+    if arg == "sharp":
+        c.refiner.size, c.refiner.hidden = 96, 64
+    if arg in ("fast", "sharp"):
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 3000, 100, 1000, 1000
     else:
         c.steps, c.log_every, c.eval_every, c.ckpt_every = 4, 2, 0, 2
