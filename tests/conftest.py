@@ -34,29 +34,17 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
-_SYNTH = ("import sys; from hmapjax import cli; sys.exit(cli.main(sys.argv[1:]))",)
-LMO_ARGS = ("--preset", "lmo-tiny", "--seed", "3")
-
-
-def _synth_cmd(*args: str) -> list:
+def _synth(*args: str) -> None:
+    """`hmapjax synth ARGS` in a subprocess with the caller's own XLA_FLAGS, not the suite's
+    -O0: rendering is bound by running its programs, not compiling them (lmo-tiny: 38 s
+    optimised against 83 s at -O0 on the 2-core CPU). The same bytes up to rare 1-level
+    rounding of a pixel; the annotations are identical."""
+    import subprocess
     import sys
 
-    return [sys.executable, "-c", *_SYNTH, "synth", *args]
-
-
-def _synth_env() -> dict:
-    """The caller's own XLA_FLAGS, not the suite's -O0: rendering is bound by running its
-    programs, not compiling them (lmo-tiny: 38 s optimised against 83 s at -O0 on the
-    2-core CPU). The same bytes up to a rare 1-level rounding of a pixel; the annotations
-    are identical."""
-    return {**os.environ, "XLA_FLAGS": _FLAGS}
-
-
-def _synth(*args: str) -> None:
-    """`hmapjax synth ARGS` in a subprocess, optimised (_synth_env)."""
-    import subprocess
-
-    subprocess.run(_synth_cmd(*args), env=_synth_env(), check=True)
+    subprocess.run([sys.executable, "-c", "import sys; from hmapjax import cli; "
+                    "sys.exit(cli.main(sys.argv[1:]))", "synth", *args],
+                   env={**os.environ, "XLA_FLAGS": _FLAGS}, check=True)
 
 
 @pytest.fixture(scope="session")
@@ -65,55 +53,27 @@ def synth():
     return _synth
 
 
-def _lmo_paths(config):
-    """(dataset, done marker, log) of lmo_tiny in the run's folder common to its workers
-    (pytest-N/: a worker's own base folder is pytest-N/popen-gwK)."""
-    base = config._tmp_path_factory.getbasetemp()
-    root = base.parent if hasattr(config, "workerinput") else base
-    return (root / "lmo-tiny-seed3", root / "lmo-tiny-seed3.done",
-            root / "lmo-tiny-seed3.log")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    """Start lmo_tiny's synthesis in the background as soon as the run is known to need it
-    (every worker collects every test; the first to create the log starts it), so the
-    tests that do not need it run meanwhile instead of waiting on it. The done marker gets
-    synth's exit status when it ends."""
-    import subprocess
-
-    if config.option.collectonly or not any("lmo_tiny" in getattr(i, "fixturenames", ())
-                                            for i in items):
-        return
-    out, done, log = _lmo_paths(config)
-    try:
-        f = open(log, "x")  # exclusive: one process of the run starts it
-    except FileExistsError:
-        return
-    with f:
-        cmd = " ".join(f"'{a}'" for a in _synth_cmd(*LMO_ARGS, "--out", str(out)))
-        subprocess.Popen(["sh", "-c", f"{cmd}; echo $? > '{done}.part' && mv '{done}.part' "
-                          f"'{done}'"], stdout=f, stderr=subprocess.STDOUT,
-                         env=_synth_env(), start_new_session=True)
-
-
 @pytest.fixture(scope="session")
-def lmo_tiny(request):
-    """`hmapjax synth --preset lmo-tiny --seed 3`, written once per test run in the run's
-    shared temporary folder by a background process (pytest_collection_modifyitems,
-    optimised as _synth); every worker waits for its done marker and fails with its log if
-    synth failed. Tests read it and never change it."""
-    import time
+def lmo_tiny(tmp_path_factory):
+    """`hmapjax synth --preset lmo-tiny --seed 3` (_synth), written once per test run: under
+    xdist in the run's shared temporary folder, by the first worker that asks while the
+    others wait on a lock and then use it as it is (a marker file says it is finished).
+    Tests read it and never change it."""
+    import fcntl
 
-    out, done, log = _lmo_paths(request.config)
-    t0 = time.monotonic()
-    while not done.exists():
-        if time.monotonic() - t0 > 1800:
-            pytest.fail(f"lmo_tiny: synth has not finished in 30 min; its log {log}:\n"
-                        + (log.read_text()[-3000:] if log.exists() else "(none)"))
-        time.sleep(0.5)
-    if done.read_text().strip() != "0":
-        pytest.fail(f"lmo_tiny: synth exited {done.read_text().strip()}; its log {log}:\n"
-                    + log.read_text()[-3000:])
+    shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if shared else base  # pytest-N/, common to this run's workers
+    out = root / "lmo-tiny-seed3"
+    done = root / "lmo-tiny-seed3.done"  # written once synth has finished: never rewritten
+    with open(root / "lmo-tiny-seed3.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not done.exists():
+                _synth("--preset", "lmo-tiny", "--out", str(out), "--seed", "3")
+                done.touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return out
 
 
