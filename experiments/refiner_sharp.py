@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 from zoo import OBJ_IDS, REPO, WORK, _timed
-from zoo_eval import DEFAULT_RUN, OUT, ci_text, dataset, write
+from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
 LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
@@ -59,12 +58,7 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "sharp"
     from demo import _train
 
     data = dataset("lmo-tiny", work)
-    run = run_dir(work, variant)
-    for name in OTHER_STAGES:
-        src, dst = zoo_run / name, run / name
-        if not dst.exists():
-            run.mkdir(parents=True, exist_ok=True)
-            (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
+    run = copy_stages(zoo_run, run_dir(work, variant), OTHER_STAGES)
     over = [f"--config.refiner.dataset={data}", f"--config.refiner.obj_ids={tuple(OBJ_IDS)}",
             *VARIANTS[variant]]
     _timed(work / "times", f"{variant}/refiner", _train, "refiner.py:sharp", over,

@@ -23,13 +23,12 @@ manifest's hashes rewritten; the verify windows, oracle, are unchanged).
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 from zoo import OBJ_IDS, REPO, WORK, _timed, stage1_dir
-from zoo_eval import DEFAULT_RUN, OUT, ci_text, dataset, write
+from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
 LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
@@ -63,12 +62,7 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
     from demo import _train
 
     data = dataset("lmo-tiny", work)
-    run = run_dir(work, variant)
-    for name in ZOO_STAGES:
-        src, dst = zoo_run / name, run / name
-        if not dst.exists():
-            run.mkdir(parents=True, exist_ok=True)
-            (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
+    run = copy_stages(zoo_run, run_dir(work, variant), ZOO_STAGES)
     for obj in OBJ_IDS:
         over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
                 f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",

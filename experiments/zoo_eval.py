@@ -79,6 +79,19 @@ def ci_text(bs: dict) -> str:
             f"{star}")
 
 
+def copy_stages(zoo_run: Path, run: Path, names) -> Path:
+    """run/: a new run folder holding copies of zoo_run's stages (or files) `names`; those
+    it has already are left as they are (a resumed experiment)."""
+    import shutil
+
+    for name in names:
+        src, dst = zoo_run / name, run / name
+        if not dst.exists():
+            run.mkdir(parents=True, exist_ok=True)
+            (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
+    return run
+
+
 def write(name: str, title: str, command: str, table_md: str, notes: list[str],
           rows: list[dict], fig, out: Path = OUT, log=None) -> Path:
     """out/name.md (title, command, table, notes, the figure), name.csv (rows), name.png (the
