@@ -104,13 +104,16 @@ def best_threshold(present, absent) -> float:
 
 def box_errors(boxes, gt_boxes) -> dict:
     """How far the search's boxes (n,4) are from the GT bbox_obj (n,4): the centre's
-    distance over the GT box's longer side and the size ratio sqrt(area / GT area), each
-    as its 10th, 50th and 90th percentile."""
+    distance over the GT box's longer side, the size ratio sqrt(area / GT area) and the
+    aspect ratio's ratio (w / h over the GT's), each as its 10th, 50th and 90th
+    percentile."""
     b, g = np.asarray(boxes, np.float64), np.asarray(gt_boxes, np.float64)
     centre = np.linalg.norm((b[:, :2] + b[:, 2:] / 2) - (g[:, :2] + g[:, 2:] / 2), axis=1)
     ratio = np.sqrt(b[:, 2] * b[:, 3] / (g[:, 2] * g[:, 3]))
+    aspect = (b[:, 2] / b[:, 3]) / (g[:, 2] / g[:, 3])
     return {"centre_err_side": np.percentile(centre / g[:, 2:].max(1), [10, 50, 90]),
-            "size_ratio": np.percentile(ratio, [10, 50, 90])}
+            "size_ratio": np.percentile(ratio, [10, 50, 90]),
+            "aspect_ratio": np.percentile(aspect, [10, 50, 90])}
 
 
 def _searcher(est) -> str:
@@ -217,7 +220,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         f"{np.median(absn):.2f} (95th percentile {np.percentile(absn, 95):.2f}); the "
         f"threshold with the fewest errors on them: {best_threshold(pres, absn):.2f}.",
         "Boxes against the GT bbox_obj, instances >= 50% visible (10th / 50th / 90th "
-        "percentile): centre error / the GT's longer side {}; size ratio {}.".format(
+        "percentile): centre error / the GT's longer side {}; size ratio {}; aspect ratio "
+        "over the GT's {}.".format(
             *("/".join(f"{x:.2f}" for x in v) for v in box_errors(
                 np.concatenate([r.search["boxes"][r.visib >= 0.5]
                                 for r in ev["search"].objects.values()]),

@@ -35,6 +35,45 @@ def test_targets_and_apply_by_hand():
                                      40 * f, 20 * f], atol=1e-4)
 
 
+def test_aspect_targets_and_apply_by_hand():
+    """With the fourth output (the object box's own log aspect ratio): the box becomes gt's
+    itself, and its window is the one the three-output apply gives (the aspect moves the
+    shorter side only)."""
+    box = np.array([100.0, 100.0, 40.0, 20.0])
+    gt = np.array([110.0, 95.0, 50.0, 30.0])
+    t = np.asarray(refiner.targets(box, gt, aspect=True))
+    np.testing.assert_allclose(t, [15.0 / 60.0, 0.0, np.log(75.0 / 60.0), np.log(50.0 / 30.0)],
+                               atol=1e-6)
+    np.testing.assert_allclose(refiner.apply(box, t), gt, atol=1e-4)
+    np.testing.assert_allclose(square_box(refiner.apply(box, t), DEFAULT_SCALE),
+                               square_box(refiner.apply(box, t[:3]), DEFAULT_SCALE), atol=1e-4)
+    # the GT taller than wide: recovered exactly
+    tall_gt = np.array([105.0, 95.0, 27.0, 30.0])
+    np.testing.assert_allclose(refiner.apply(box, refiner.targets(box, tall_gt, True)),
+                               tall_gt, atol=1e-4)
+    # da = 0 (an untrained head): a square of the longer side, the window unchanged;
+    # da = -2, clipped to -MAX_LOG_ASPECT = -1.5: h the longer side, 40, w 40 e^-1.5
+    assert refiner.MAX_LOG_ASPECT == 1.5
+    for da, wh in ((0.0, [40.0, 40.0]), (-2.0, [40.0 * np.exp(-1.5), 40.0])):
+        b = np.asarray(refiner.apply(box, np.array([0.0, 0.0, 0.0, da])))
+        np.testing.assert_allclose(b[2:], wh, atol=1e-4)
+        np.testing.assert_allclose(b[:2] + (b[2:] - 1) / 2, [119.5, 109.5], atol=1e-4)
+
+
+def test_moved_boxes_aspect_jitter():
+    gt = jnp.tile(jnp.asarray([[200.0, 100.0, 80.0, 40.0]]), (20000, 1))
+    key = jax.random.key(3)
+    b = np.asarray(moved_boxes(key, gt, 0.08, 0.15, 0.1))
+    np.testing.assert_allclose(np.log((b[:, 2] / b[:, 3]) / 2.0).std(), 0.1, rtol=0.03)
+    # the area's scale is the size jitter's alone, and the centres are those without it
+    np.testing.assert_allclose(np.log(np.sqrt(b[:, 2] * b[:, 3] / 3200.0)).std(), 0.15,
+                               rtol=0.03)
+    plain = np.asarray(moved_boxes(key, gt, 0.08, 0.15))
+    np.testing.assert_allclose(b[:, :2] + (b[:, 2:] - 1) / 2,
+                               plain[:, :2] + (plain[:, 2:] - 1) / 2, atol=1e-3)
+    np.testing.assert_array_equal(plain, np.asarray(moved_boxes(key, gt, 0.08, 0.15, 0.0)))
+
+
 def test_training_crops_are_crop_window_on_the_uint8_frames():
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
@@ -71,6 +110,15 @@ def test_an_untrained_refiner_leaves_the_boxes_and_refine_zero_is_off():
              8: search.Detections(np.array([[1.0, 2.0, 3.0, 4.0]], np.float32), np.array([0.7]))}
     out = search.refine_detections(ref, frame, found, {3: 1}, search.SearchConfig())
     np.testing.assert_allclose(out[3].boxes, found[3].boxes, atol=1e-5)  # zero head
+    wide = refiner.Refiner(refiner.RefinerConfig(n_objects=2, size=32, aspect=True),
+                           rngs=nnx.Rngs(0))
+    assert wide(jnp.zeros((1, 32, 32, 3)), jnp.array([1])).shape == (1, 4)
+    out = search.refine_detections(Net.of(wide, wide.config), frame, found, {3: 1},
+                                   search.SearchConfig())
+    square = found[3].boxes.copy()  # da 0: squares of the longer side, the same centres
+    square[:, :2] -= (square[:, 2:].max(1, keepdims=True) - square[:, 2:]) / 2
+    square[:, 2:] = square[:, 2:].max(1, keepdims=True)
+    np.testing.assert_allclose(out[3].boxes, square, atol=1e-4)
     assert out[8] is found[8]  # no head: as it was
     off = search.refine_detections(ref, frame, found, {3: 1}, search.SearchConfig(refine=0))
     assert off is found

@@ -4,12 +4,14 @@ prepare() loads every frame of config.refiner.dataset's `splits` (default train_
 train) holding an instance of one of `obj_ids` at least `min_visib` visible, as uint8 on
 the device, with those instances' bbox_obj. batch(): random instances, each box moved
 like a detector's error (the centre by N(0, shift) of the box's longer side per axis, the
-size by exp(N(0, log_scale))), its window (square, DEFAULT_SCALE) resampled to the net's
-size by `crop_windows` (bilinear, crop_window's sampling, on the uint8 frames), models.augment's
-photometric jitter; the targets are models.refiner.targets of the moved box.
-loss(): L1 on (dx, dy, ds). evaluate(): on the val split's instances at least
-`min_visib` visible, boxes moved the same way with a fixed key: the window-centre error and
-|log side ratio| before and after one refinement (medians), and the L1 loss.
+size by exp(N(0, log_scale)), its aspect ratio by exp(N(0, log_aspect))), its window
+(square, DEFAULT_SCALE) resampled to the net's size by `crop_windows` (bilinear,
+crop_window's sampling, on the uint8 frames), models.augment's photometric jitter; the
+targets are models.refiner.targets of the moved box.
+loss(): L1 on (dx, dy, ds[, da]). evaluate(): on the val split's instances at least
+`min_visib` visible, boxes moved the same way with a fixed key: the window-centre error,
+|log side ratio| and the share of boxes with IoU >= 0.5 with the GT box (detection recall's
+criterion) before and after one refinement (medians), and the L1 loss.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from flax import nnx
 
 from hmapjax import bop
 from hmapjax.data.windows import DEFAULT_SCALE, square_box
+from hmapjax.metrics import box_iou
 from hmapjax.models.augment import augment, augment_config
 from hmapjax.models.refiner import Refiner, apply, from_config, targets
 from hmapjax.train.config import ConfigError
@@ -36,14 +39,15 @@ EVAL_INSTANCES = 512
 def refiner_defaults() -> ml_collections.ConfigDict:
     """config.refiner: dataset (a BOP folder), obj_ids (the objects: the output heads, in
     that order; required), splits the frames come from, min_visib (instances used),
-    widths / size / hidden (RefinerConfig), shift (std of the centre's error per axis, a
-    fraction of the box's longer side) and log_scale (std of its size's log error): the
-    boxes' jitter, a little wider than the zoo detector's errors on val
+    widths / size / hidden / aspect (RefinerConfig), shift (std of the centre's error per
+    axis, a fraction of the box's longer side), log_scale (std of its size's log error) and
+    log_aspect (std of its aspect ratio's log error; 0: the size's error alone): the boxes'
+    jitter, a little wider than the zoo detector's errors on val
     (docs/tables/detection_val.md, "Boxes"); augment (models.augment name), eval_split."""
     return ml_collections.ConfigDict(dict(
         dataset="", obj_ids=(), splits=("train_pbr", "train"), min_visib=0.3,
-        widths=(16, 32, 48, 64), size=64, hidden=128, shift=0.08, log_scale=0.15,
-        augment="photometric", eval_split="val"))
+        widths=(16, 32, 48, 64), size=64, hidden=128, aspect=False, shift=0.08,
+        log_scale=0.15, log_aspect=0.0, augment="photometric", eval_split="val"))
 
 
 def load_instances(root, splits, obj_ids, min_visib: float):
@@ -90,14 +94,20 @@ def crop_windows(frames, idx, boxes, size: int):
         + fv * ((1 - fu) * tap(1, 0) + fu * tap(1, 1))
 
 
-def moved_boxes(key, boxes, shift: float, log_scale: float):
-    """bbox xywh (B,4) with the centre moved by N(0, shift) x the longer side per axis and
-    the size scaled by exp(N(0, log_scale)): a detector's error."""
+def moved_boxes(key, boxes, shift: float, log_scale: float, log_aspect: float = 0.0):
+    """bbox xywh (B,4) with the centre moved by N(0, shift) x the longer side per axis,
+    the size scaled by exp(N(0, log_scale)) and, where log_aspect > 0, the aspect ratio by
+    exp(N(0, log_aspect)) (w and h by its square root and inverse square root, so the area
+    is the size's alone): a detector's error."""
     k_c, k_s = jax.random.split(key)
+    n = boxes.shape[0]
     side = boxes[:, 2:].max(-1, keepdims=True)
     c = boxes[:, :2] + 0.5 * (boxes[:, 2:] - 1.0) \
-        + shift * side * jax.random.normal(k_c, (boxes.shape[0], 2))
-    wh = boxes[:, 2:] * jnp.exp(log_scale * jax.random.normal(k_s, (boxes.shape[0], 1)))
+        + shift * side * jax.random.normal(k_c, (n, 2))
+    wh = boxes[:, 2:] * jnp.exp(log_scale * jax.random.normal(k_s, (n, 1)))
+    if log_aspect > 0:  # its own key: the boxes of a recipe without it stay as they were
+        a = log_aspect * jax.random.normal(jax.random.fold_in(key, 2), (n, 1))
+        wh = wh * jnp.exp(jnp.concatenate([a, -a], -1) / 2)
     return jnp.concatenate([c - 0.5 * (wh - 1.0), wh], -1)
 
 
@@ -128,10 +138,10 @@ class RefinerTask:
     def _sample(self, key, frames, rows):
         rc = self.rc
         gt = rows[:, 2:]
-        box = moved_boxes(key, gt, rc.shift, rc.log_scale)
+        box = moved_boxes(key, gt, rc.shift, rc.log_scale, rc.get("log_aspect", 0.0))
         x = crop_windows(frames, rows[:, 0].astype(jnp.int32),
                          square_box(box, DEFAULT_SCALE), self.net.size)
-        return x, rows[:, 1].astype(jnp.int32), targets(box, gt), box, gt
+        return x, rows[:, 1].astype(jnp.int32), targets(box, gt, self.net.aspect), box, gt
 
     def batch(self, config, key, step):
         del step
@@ -145,7 +155,10 @@ class RefinerTask:
     def loss(self, model, batch, key):
         del key
         d = jnp.abs(model(batch["images"], batch["obj"]) - batch["targets"])
-        return jnp.mean(d), {"shift_l1": jnp.mean(d[:, :2]), "scale_l1": jnp.mean(d[:, 2])}
+        parts = {"shift_l1": jnp.mean(d[:, :2]), "scale_l1": jnp.mean(d[:, 2])}
+        if self.net.aspect:
+            parts["aspect_l1"] = jnp.mean(d[:, 3])
+        return jnp.mean(d), parts
 
     def evaluate(self, model, config):
         graphdef, state = nnx.split(model)
@@ -155,14 +168,16 @@ class RefinerTask:
         return {"centre_err_before": float(np.median(before[:, 0])),
                 "centre_err_after": float(np.median(after[:, 0])),
                 "log_scale_err_before": float(np.median(before[:, 1])),
-                "log_scale_err_after": float(np.median(after[:, 1])), "l1": float(l1)}
+                "log_scale_err_after": float(np.median(after[:, 1])),
+                "iou50_before": float(np.mean(before[:, 2] >= 0.5)),
+                "iou50_after": float(np.mean(after[:, 2] >= 0.5)), "l1": float(l1)}
 
 
 def _errors(box, gt):
-    """(B,2): window-centre error over the GT window's side, |log side ratio|."""
+    """(B,3): window-centre error over the GT window's side, |log side ratio|, IoU."""
     t = targets(box, gt)
     return jnp.stack([jnp.linalg.norm(t[:, :2], axis=-1) * jnp.exp(-t[:, 2]),
-                      jnp.abs(t[:, 2])], -1)
+                      jnp.abs(t[:, 2]), box_iou(box, gt)], -1)
 
 
 @partial(jax.jit, static_argnums=(0, 4))

@@ -1,25 +1,25 @@
-"""The search's box refiner on 96 px windows (experiments/refiner.py:sharp) against the
-zoo's 64 px one (`fast`), on the same instances (issue 19: the search's boxes are what
-its poses lose to the oracle's; experiments/window_sensitivity.py: a window 10% too large
-costs 5-10 points of 2-D 5 px).
+"""Variants of the search's box refiner beside the zoo's (`fast`, 64 px), on the same
+instances (issue 19: the search's boxes are what its poses and recall lose to the oracle's;
+experiments/window_sensitivity.py: a window 10% too large costs 5-10 points of 2-D 5 px).
 
-    python experiments/refiner_sharp.py train [--variant sharp128]  # ~45 min, resumable
-    python experiments/refiner_sharp.py eval [--split val|test]
-    python experiments/refiner_sharp.py export [--variant sharp128]  # -> zoo/lmo-tiny/refiner/
+    python experiments/refiner_variants.py train --variant aspect  # ~15-45 min, resumable
+    python experiments/refiner_variants.py eval [--variants aspect] [--split val|test]
+    python experiments/refiner_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
-train: experiments/refiner.py:sharp (VARIANTS: as it is, or with the 128-wide dense layer
-of `fast`) on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent) into
-WORK/<variant>-run/refiner; the run folder gets copies of every other zoo stage, so it is
-the zoo run with that refiner.
+VARIANTS: `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its 128-wide
+dense layer) and `aspect` (refiner.py:aspect: `fast` with the aspect ratio's correction).
+train: the variant on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent)
+into WORK/<variant>-run/refiner; the run folder gets copies of every other zoo stage, so
+it is the zoo run with that refiner.
 eval: detection mode (the zoo's detector, then PASSES passes of each refiner: the zoo's
-and every trained variant's) on every
-instance >= 10% visible: recall (IoU >= 0.5 with the GT bbox_obj) on those >= 50%
-visible (the mean over objects, as docs/tables/detection.md), the boxes' centre error and
-size ratio, and DeepHMap / DeepHMap++ 2-D 5 px and ADD(-S) 0.1 d (absent calls are
-failures), each row against the zoo's refiner at one pass as paired-bootstrap intervals
-over the same instances; the GT boxes (oracle) beside them. Writes
-docs/tables/refiner_sharp_<split>.{md,csv,png}.
-export: the sharp refiner into zoo/lmo-tiny/refiner (zoo.add_stage: float16, the
+and each of `--variants`, default every trained one) on every instance >= 10% visible:
+recall (IoU >= 0.5 with the GT bbox_obj) on those >= 50% visible (the mean over objects,
+as docs/tables/detection.md), the boxes' centre error, size ratio and aspect ratio, and
+DeepHMap / DeepHMap++ 2-D 5 px and ADD(-S) 0.1 d (absent calls are failures), each row
+against the zoo's refiner at one pass as paired-bootstrap intervals over the same
+instances; the GT boxes (oracle) beside them. Writes
+docs/tables/refiner_<variants>_<split>.{md,csv,png}.
+export: the variant's refiner into zoo/lmo-tiny/refiner (zoo.add_stage: float16, the
 manifest's hashes rewritten).
 """
 
@@ -41,40 +41,41 @@ OTHER_STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc"
                 "models_info.json")
 PASSES = (1, 2)
 """Refinement passes tried per refiner (SearchConfig.refine)."""
-VARIANTS = {"sharp": [], "sharp128": ["--config.refiner.hidden=128"]}
-"""The recipe `sharp` (96 px windows, a 64-wide dense layer: ~190 k parameters) and beside
-it on val `sharp128` (fast's 128-wide dense layer: ~340 k; exported, it would take the zoo
-~0.1 MB over its 20 MB budget, tests/test_zoo.py)."""
-COMMAND = "python experiments/refiner_sharp.py"
+VARIANTS = {"sharp": ("refiner.py:sharp", []),
+            "sharp128": ("refiner.py:sharp", ["--config.refiner.hidden=128"]),
+            "aspect": ("refiner.py:aspect", [])}
+"""variant: (recipe, overrides). `sharp` (96 px windows, a 64-wide dense layer: ~190 k
+parameters) and beside it `sharp128` (fast's 128-wide dense layer: ~340 k; exported, it
+would take the zoo ~0.1 MB over its 20 MB budget, tests/test_zoo.py); `aspect`: fast's
+net and windows with a fourth output, the aspect ratio (180 k parameters)."""
+COMMAND = "python experiments/refiner_variants.py"
 
 
 def run_dir(work: Path, variant: str) -> Path:
     return work / f"{variant}-run"
 
 
-def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "sharp",
-          log=print) -> Path:
+def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
     """WORK/<variant>-run: the zoo's other stages (copied) and refiner/, the variant."""
     from demo import _train
 
     data = dataset("lmo-tiny", work)
     run = copy_stages(zoo_run, run_dir(work, variant), OTHER_STAGES)
+    recipe, extra = VARIANTS[variant]
     over = [f"--config.refiner.dataset={data}", f"--config.refiner.obj_ids={tuple(OBJ_IDS)}",
-            *VARIANTS[variant]]
-    _timed(work / "times", f"{variant}/refiner", _train, "refiner.py:sharp", over,
-           run / "refiner", log)
+            *extra]
+    _timed(work / "times", f"{variant}/refiner", _train, recipe, over, run / "refiner", log)
     return run
 
 
-def export(work: Path = WORK, dest: Path = DEFAULT_RUN, variant: str = "sharp",
-           log=print) -> Path:
+def export(variant: str, work: Path = WORK, dest: Path = DEFAULT_RUN, log=print) -> Path:
     """The variant's refiner in the zoo run dest as refiner/ (its entry: this command)."""
     from zoo import _git_commit, _train_s
 
     from hmapjax import zoo
 
     def extra(rel, wd):
-        flag = "" if variant == "sharp" else f" --variant {variant}"
+        flag = f" --variant {variant}"
         return {**_train_s(work, f"{variant}/refiner", wd), "commit": _git_commit(),
                 "command": f"{COMMAND} train{flag} && {COMMAND} export{flag}"}
 
@@ -109,7 +110,17 @@ def _recall(s) -> float:
                           for o in np.unique(s["obj"][half])]))
 
 
-def evaluate(split: str = "val", work: Path = WORK, out: Path = OUT, log=print) -> Path:
+def _label(run: Path, name: str) -> str:
+    """'aspect (64 px, aspect)': the variant and its refiner's window (and aspect output)."""
+    import json
+
+    rc = json.loads((run / "refiner" / "config.json").read_text())["refiner"]
+    return f"{name} ({rc['size']} px{', aspect' if rc.get('aspect') else ''})"
+
+
+def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = OUT,
+             log=print) -> Path:
+    """The table of the module docstring for `variants` (default: every trained one)."""
     import matplotlib.pyplot as plt
     from detection import box_errors
 
@@ -119,8 +130,13 @@ def evaluate(split: str = "val", work: Path = WORK, out: Path = OUT, log=print) 
 
     data = dataset("lmo-tiny")
     info = bop.load_models_info(data / "models" / "models_info.json")
-    runs = {"zoo (64 px)": DEFAULT_RUN, **{f"{v} (96 px)": run_dir(work, v) for v in VARIANTS
-                                           if (run_dir(work, v) / "refiner").is_dir()}}
+    trained = [v for v in VARIANTS if (run_dir(work, v) / "refiner").is_dir()]
+    variants = list(variants or trained)
+    if missing := sorted(set(variants) - set(trained)):
+        raise SystemExit(f"{[str(run_dir(work, v)) for v in missing]}: not trained "
+                         f"(python experiments/refiner_variants.py train --variant V)")
+    runs = {_label(DEFAULT_RUN, "zoo"): DEFAULT_RUN,
+            **{_label(run_dir(work, v), v): run_dir(work, v) for v in variants}}
     res = {}
     for name, run in runs.items():
         est = Estimator.from_run(run, models_info=info)
@@ -133,8 +149,8 @@ def evaluate(split: str = "val", work: Path = WORK, out: Path = OUT, log=print) 
                                                                      "search")
     base = next(k for k in res if k.startswith("zoo"))
     head = ["windows", "recall (>= 50% visible)", "centre error / side (10/50/90%)",
-            "size ratio (10/50/90%)"] + [f"{LABELS[m]} {label}" for m in METHODS
-                                         for label in METRICS.values()]
+            "size ratio (10/50/90%)", "aspect ratio (10/50/90%)"] + [
+        f"{LABELS[m]} {label}" for m in METHODS for label in METRICS.values()]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = []
     for name, s in res.items():
@@ -147,7 +163,7 @@ def evaluate(split: str = "val", work: Path = WORK, out: Path = OUT, log=print) 
             cells += [f"{100 * row['recall_visib50']:.1f}%"] + [
                 "/".join(f"{x:.2f}" for x in v) for v in be.values()]
         else:
-            cells += ["", "", ""]
+            cells += ["", "", "", ""]
         for m in METHODS:
             for key in METRICS:
                 a, b = res[base][m, key], s[m, key]
@@ -179,8 +195,10 @@ def evaluate(split: str = "val", work: Path = WORK, out: Path = OUT, log=print) 
     ax.set(ylabel="instances passing (%)", title=f"Box refiners, lmo-tiny {split}")
     ax.legend()
     fig.tight_layout()
-    return write(f"refiner_sharp_{split}", f"The search's box refiner at 96 px, lmo-tiny {split}",
-                 COMMAND + " eval" + ("" if split == "val" else f" --split {split}"),
+    return write(f"refiner_{'_'.join(variants)}_{split}",
+                 f"Box refiners {', '.join(variants)} beside the zoo's, lmo-tiny {split}",
+                 f"{COMMAND} eval --variants {' '.join(variants)}"
+                 + ("" if split == "val" else f" --split {split}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 
@@ -188,13 +206,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("cmd", choices=("train", "eval", "export"))
     ap.add_argument("--split", default="val", choices=("val", "test"))
-    ap.add_argument("--variant", choices=tuple(VARIANTS), default="sharp")
+    ap.add_argument("--variant", choices=tuple(VARIANTS), help="train / export: which")
+    ap.add_argument("--variants", nargs="+", choices=tuple(VARIANTS),
+                    help="eval: the variants beside the zoo's (default: every trained one)")
     args = ap.parse_args(argv)
     made = {"train": train, "export": export}
     if args.cmd in made:
-        print(f"wrote {made[args.cmd](variant=args.variant)}")
+        if args.variant is None:
+            ap.error(f"{args.cmd} needs --variant ({', '.join(VARIANTS)})")
+        print(f"wrote {made[args.cmd](args.variant)}")
     else:
-        evaluate(args.split)
+        evaluate(args.split, args.variants)
     return 0
 
 if __name__ == "__main__":
