@@ -7,7 +7,7 @@ experiments/window_sensitivity.py: a window 10% too large costs 5-10 points of 2
     python experiments/refiner_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
 VARIANTS: `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its 128-wide
-dense layer) and `aspect` (refiner.py:aspect: `fast` with the aspect ratio's correction).
+dense layer) and `aspect` (refiner.py:aspect: `fast` that also sets the box's aspect ratio).
 train: the variant on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent)
 into WORK/<variant>-run/refiner; the run folder gets copies of every other zoo stage, so
 it is the zoo run with that refiner.
@@ -112,9 +112,9 @@ def _recall(s) -> float:
 
 def _label(run: Path, name: str) -> str:
     """'aspect (64 px, aspect)': the variant and its refiner's window (and aspect output)."""
-    import json
+    from hmapjax import runs
 
-    rc = json.loads((run / "refiner" / "config.json").read_text())["refiner"]
+    rc = runs.read_config(run / "refiner")["refiner"]
     return f"{name} ({rc['size']} px{', aspect' if rc.get('aspect') else ''})"
 
 

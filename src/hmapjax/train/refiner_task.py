@@ -138,7 +138,7 @@ class RefinerTask:
     def _sample(self, key, frames, rows):
         rc = self.rc
         gt = rows[:, 2:]
-        box = moved_boxes(key, gt, rc.shift, rc.log_scale, rc.get("log_aspect", 0.0))
+        box = moved_boxes(key, gt, rc.shift, rc.log_scale, rc.log_aspect)
         x = crop_windows(frames, rows[:, 0].astype(jnp.int32),
                          square_box(box, DEFAULT_SCALE), self.net.size)
         return x, rows[:, 1].astype(jnp.int32), targets(box, gt, self.net.aspect), box, gt
