@@ -25,30 +25,45 @@ def _upsampled_grid(key, height, width, cell, channels):
     return jax.image.resize(grid, (gh * cell, gw * cell, channels), "linear")[:height, :width]
 
 
+def _shape(key, width: int, height: int, scale: float):
+    """One shape's random parameters (its key's draws, in the order they were always made)."""
+    k_kind, k_pos, k_size, k_col, k_ang, k_per = jax.random.split(key, 6)
+    cu, cv = jax.random.uniform(k_pos, (2,)) * jnp.array([width, height], jnp.float32)
+    a, b = jax.random.uniform(k_size, (2,), jnp.float32, 0.02, 0.15) * scale
+    colour = jax.random.uniform(k_col, (3,))
+    ang = jax.random.uniform(k_ang, (), jnp.float32, 0.0, jnp.pi)
+    kind = jax.random.randint(k_kind, (), 0, 3)
+    period = jax.random.uniform(k_per, (), jnp.float32, 4.0, 24.0)
+    return cu, cv, a, b, colour, ang, kind, period
+
+
 @partial(jax.jit, static_argnums=(1, 2))
 def background(key, height, width):
-    """A (height, width, 3) float32 RGB image in [0, 1], deterministic per key."""
+    """A (height, width, 3) float32 RGB image in [0, 1], deterministic per key.
+
+    The shapes' parameters are drawn for all N_SHAPES keys at once (vmap) and painted in
+    order by a scan: the same values as drawing and painting one shape after another in
+    Python, in one small program instead of N_SHAPES unrolled copies (its compile took
+    ~20 s of every program that draws a background: the synthesis, every crop)."""
     k_field, k_noise, k_shape = jax.random.split(key, 3)
     img = _upsampled_grid(k_field, height, width, max(height, width) // 3, 3)
     v, u = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
                         jnp.arange(width, dtype=jnp.float32), indexing="ij")
-    scale = float(max(height, width))
-    for k in jax.random.split(k_shape, N_SHAPES):
-        k_kind, k_pos, k_size, k_col, k_ang, k_per = jax.random.split(k, 6)
-        cu, cv = jax.random.uniform(k_pos, (2,)) * jnp.array([width, height], jnp.float32)
-        a, b = jax.random.uniform(k_size, (2,), jnp.float32, 0.02, 0.15) * scale
-        colour = jax.random.uniform(k_col, (3,))
-        ang = jax.random.uniform(k_ang, (), jnp.float32, 0.0, jnp.pi)
+    shapes = jax.vmap(_shape, (0, None, None, None))(
+        jax.random.split(k_shape, N_SHAPES), width, height, float(max(height, width)))
+
+    def paint(img, p):
+        cu, cv, a, b, colour, ang, kind, period = p
         du, dv = u - cu, v - cv
         x = jnp.cos(ang) * du + jnp.sin(ang) * dv
         y = -jnp.sin(ang) * du + jnp.cos(ang) * dv
-        kind = jax.random.randint(k_kind, (), 0, 3)
         disc = (x / a) ** 2 + (y / b) ** 2 <= 1.0
         rect = (jnp.abs(x) <= a) & (jnp.abs(y) <= b)
-        period = jax.random.uniform(k_per, (), jnp.float32, 4.0, 24.0)
         stripes = rect & (jnp.mod(x, period) < 0.5 * period)
         inside = jnp.where(kind == 0, disc, jnp.where(kind == 1, rect, stripes))
-        img = jnp.where(inside[..., None], colour, img)
+        return jnp.where(inside[..., None], colour, img), None
+
+    img, _ = jax.lax.scan(paint, img, shapes)
     for k, cell in zip(jax.random.split(k_noise, len(NOISE_CELLS)), NOISE_CELLS, strict=True):
         img = img + 0.3 * (_upsampled_grid(k, height, width, cell, 3) - 0.5)
     return jnp.clip(img, 0.0, 1.0)
