@@ -37,12 +37,20 @@ METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
 ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
               "models_info.json")
 VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
-                                  "--config.heatmap.shift_jitter=0.12"]}
+                                  "--config.heatmap.shift_jitter=0.12"],
+            "scale": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"]}
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
-within +-8%, the search's val errors' ~90th percentiles) and the alternative tried beside it
-on val, `wider` (0.8-1.3x, +-12%), in WORK/<variant>-run; `--variant` picks one."""
+within +-8%, the search's val errors' ~90th percentiles) and the alternatives tried beside
+it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12%) and
+`scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the zoo's `wide` net, INIT), a stage
+1 pushed to read the object's size from its pixels rather than from the window
+(experiments/scale_following.py measures how much its poses follow the window)."""
+INIT = {"scale": "stage1_search"}
+"""The zoo stage a variant continues (default: stage1/, the `fast` nets): init_dir."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
-          "wider": "windows 0.8-1.3x the default side, centre within +-12% of it"}
+          "wider": "windows 0.8-1.3x the default side, centre within +-12% of it",
+          "scale": "windows 0.7-1.4x the default side, centre within +-8% of it, "
+                   "3000 steps from the zoo's wide net"}
 COMMAND = "python experiments/stage1_wide.py"
 
 
@@ -53,6 +61,13 @@ def run_dir(work: Path, variant: str) -> Path:
 
 def search_dir(run: Path, obj: int) -> Path:
     return run / "stage1_search" / f"obj_{obj:06d}"
+
+
+def init_dir(zoo_run: Path, variant: str, obj: int) -> Path:
+    """The zoo net the variant's net of obj continues (INIT)."""
+    if INIT.get(variant) == "stage1_search":
+        return search_dir(zoo_run, obj)
+    return stage1_dir(zoo_run, obj)
 
 
 def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
@@ -67,7 +82,7 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
         over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
                 f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",
                 "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)",
-                f"--config.heatmap.init_from={stage1_dir(zoo_run, obj)}",
+                f"--config.heatmap.init_from={init_dir(zoo_run, variant, obj)}",
                 *VARIANTS[variant]]
         _timed(work / "times", ("" if variant == "wide" else f"{variant}/")
                + f"stage1_search/obj_{obj:06d}",
@@ -129,9 +144,13 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
 
     data = dataset("lmo-tiny")
     run = run_dir(work, variant)
-    base, wide = scores(run, data, split, False), scores(run, data, split, True)
-    head = ["windows", "method", "metric", "instances", "zoo stage 1", f"{variant} stage 1",
-            f"{variant} - zoo [95% CI]"]
+    # a variant that continues the zoo's wide nets is scored against them (INIT)
+    on_wide = INIT.get(variant) == "stage1_search"
+    base_name = "zoo wide" if on_wide else "zoo"
+    base = scores(DEFAULT_RUN, data, split, True) if on_wide else scores(run, data, split, False)
+    wide = scores(run, data, split, True)
+    head = ["windows", "method", "metric", "instances", f"{base_name} stage 1",
+            f"{variant} stage 1", f"{variant} - {base_name} [95% CI]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = []
     for mode in MODES:
@@ -144,16 +163,17 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
                 rows.append({"windows": mode, "method": m, "metric": key, "n": a.size,
                              "zoo": float(a.mean()), "wide": float(b.mean()),
                              "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
+    base_text = ("zoo wide: zoo/lmo-tiny's stage1_search/ nets (experiments/heatmap.py:wide)"
+                 if on_wide else "zoo: zoo/lmo-tiny's stage 1 (experiments/heatmap.py:fast)")
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
-             "instance >= 10% visible; the same instances in every row. zoo: zoo/lmo-tiny's "
-             f"stage 1 (experiments/heatmap.py:fast) for every window; {variant}: it "
-             f"continued with experiments/heatmap.py:wide ({JITTER[variant]}) for every "
-             "window, the GT boxes' too; every other stage is the zoo's. search: the zoo's "
-             "detector and refiner (absent calls count as failures)."]
+             f"instance >= 10% visible; the same instances in every row. {base_text} for "
+             f"every window; {variant}: experiments/heatmap.py:wide ({JITTER[variant]}) for "
+             "every window, the GT boxes' too; every other stage is the zoo's. search: the "
+             "zoo's detector and refiner (absent calls count as failures)."]
     fig, ax = plt.subplots(figsize=(8, 3.6))
     names = [f"{r['windows']}\n{LABELS[r['method']]}\n{METRICS[r['metric']]}" for r in rows]
     x = np.arange(len(rows))
-    ax.bar(x - 0.2, [100 * r["zoo"] for r in rows], 0.4, label="zoo stage 1")
+    ax.bar(x - 0.2, [100 * r["zoo"] for r in rows], 0.4, label=f"{base_name} stage 1")
     ax.bar(x + 0.2, [100 * r["wide"] for r in rows], 0.4, label=f"{variant} stage 1")
     ax.set_xticks(x, names, fontsize=6)
     ax.set(ylabel="instances passing (%)",
