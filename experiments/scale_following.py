@@ -30,10 +30,11 @@ from pathlib import Path
 
 import numpy as np
 from window_sensitivity import moved_boxes
-from zoo_eval import DEFAULT_RUN, OUT, dataset, write
+from zoo_eval import DEFAULT_RUN, OUT, REPO, dataset, write
 
 FACTORS = (0.85, 0.92, 1.0, 1.09, 1.18)
-"""Box size factors: about the search's 10th-90th percentile size errors and a little past."""
+"""Box size factors, 0.85-1.18x: about the search's 10th-90th percentile size errors on val
+(0.90 / 1.20x), a little past them at the small end."""
 COMMAND = "python experiments/scale_following.py"
 N_BOOT = 2000
 
@@ -91,6 +92,12 @@ def following(ratios: np.ndarray, factors=FACTORS, seed: int = 0) -> dict:
             "hi": float(np.percentile(boot, 97.5)), "n": int(keep.sum())}
 
 
+def _rel(path) -> str:
+    """path as the command line gives it: relative to the repository where inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
+
+
 def run(runs=(DEFAULT_RUN,), split: str = "val", out: Path = OUT, log=print) -> Path:
     import matplotlib.pyplot as plt
 
@@ -126,7 +133,8 @@ def run(runs=(DEFAULT_RUN,), split: str = "val", out: Path = OUT, log=print) -> 
              "right; the factor itself: the pose follows the window). following: the median "
              "per-instance slope of log z ratio on log factor, over instances with a pose at "
              "every factor (0: stage 1 reads the object's size; 1: it follows the window), "
-             "with a 95% bootstrap interval of the median."]
+             "with a 95% bootstrap interval of the median; instances: those the net poses at "
+             "every factor (so they differ a little between nets)."]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(FACTORS, FACTORS, "k:", label="follows the window (1)")
     ax.axhline(1.0, color="grey", lw=0.8, label="reads the size (0)")
@@ -137,8 +145,11 @@ def run(runs=(DEFAULT_RUN,), split: str = "val", out: Path = OUT, log=print) -> 
            title=f"Does the pose follow the window's scale? lmo-tiny {split}")
     ax.legend(fontsize=7)
     fig.tight_layout()
+    command = COMMAND + ("" if split == "val" else f" --split {split}")
+    if [Path(r) for r in runs] != [DEFAULT_RUN]:
+        command += " --run " + " ".join(_rel(r) for r in runs)
     return write(f"scale_following_{split}", f"Stage 1's pose against the window's scale, "
-                 f"lmo-tiny {split}", COMMAND + ("" if split == "val" else f" --split {split}"),
+                 f"lmo-tiny {split}", command,
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 

@@ -7,7 +7,9 @@ instances in both modes.
     python experiments/stage1_wide.py export           # -> zoo/lmo-tiny/stage1_search/
 
 train: experiments/heatmap.py:wide (WIDE_* there: window side 0.83-1.2x the default, centre
-within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N, on the zoo's lmo-tiny train split
+within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of INIT: from its
+stage1_search/obj_N, and scored against those nets; the CSV's `zoo` / `wide` columns are
+then those nets and the variant's), on the zoo's lmo-tiny train split
 (experiments/zoo.py's data; made when absent), into WORK/wide-run/stage1_search/obj_N
 (heatmap.windows "search"); the run folder gets copies of every zoo stage beside it, so
 it is the zoo run plus the nets for the search's windows.

@@ -20,8 +20,12 @@ import tempfile
 
 # The caller's own flags, kept where the xdist workers and subprocesses find them: they
 # inherit the controller's XLA_FLAGS with -O0 already added, so reading XLA_FLAGS there gave
-# _synth the suite's -O0 (lmo-tiny's synthesis took 84 s of a worker instead of ~35 s).
-_FLAGS = os.environ.setdefault("HMAPJAX_TEST_CALLER_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+# _synth the suite's -O0 (lmo-tiny's synthesis took 84 s of a worker in a suite run, 16 s
+# with this). Set by the controller (or the only process) each run, read by the workers.
+_CALLER = "HMAPJAX_TEST_CALLER_XLA_FLAGS"
+if "PYTEST_XDIST_WORKER" not in os.environ:
+    os.environ[_CALLER] = os.environ.get("XLA_FLAGS", "")
+_FLAGS = os.environ.get(_CALLER, os.environ.get("XLA_FLAGS", ""))
 if "xla_backend_optimization_level" not in _FLAGS:
     os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0 " \
                               "--xla_llvm_disable_expensive_passes=true".strip()

@@ -1,5 +1,7 @@
 """The procedural backgrounds (synth/backgrounds.py): every dataset's and every training
-crop's pixels, so a change to how they are computed must not change a value."""
+crop's pixels, so a change to how they are computed must not change a value. Bitwise
+equality is XLA:CPU's, the suite's platform (a GPU's sin/cos and FMA contraction may
+differ in the last bit)."""
 
 import hashlib
 

@@ -43,8 +43,9 @@ def background(key, height, width):
 
     The shapes' parameters are drawn for all N_SHAPES keys at once (vmap) and painted in
     order by a scan: the same values as drawing and painting one shape after another in
-    Python, in one small program instead of N_SHAPES unrolled copies (its compile took
-    ~20 s of every program that draws a background: the synthesis, every crop)."""
+    Python, in one small program instead of N_SHAPES unrolled copies, which every program
+    that draws a background (the synthesis, every training crop) compiled
+    (benchmarks/bench_background.py)."""
     k_field, k_noise, k_shape = jax.random.split(key, 3)
     img = _upsampled_grid(k_field, height, width, max(height, width) // 3, 3)
     v, u = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
