@@ -7,7 +7,7 @@ instances in both modes.
     python experiments/stage1_wide.py export           # -> zoo/lmo-tiny/stage1_search/
 
 train: experiments/heatmap.py:wide (WIDE_* there: window side 0.83-1.2x the default, centre
-within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of INIT: from its
+within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of FROM_WIDE: from its
 stage1_search/obj_N, and scored against those nets; the CSV's `zoo` / `wide` columns are
 then those nets and the variant's), on the zoo's lmo-tiny train split
 (experiments/zoo.py's data; made when absent), into WORK/wide-run/stage1_search/obj_N
@@ -44,11 +44,12 @@ VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
 within +-8%, the search's val errors' ~90th percentiles) and the alternatives tried beside
 it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12%) and
-`scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the zoo's `wide` net, INIT), a stage
+`scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the zoo's `wide` net, FROM_WIDE), a stage
 1 pushed to read the object's size from its pixels rather than from the window
 (experiments/scale_following.py measures how much its poses follow the window)."""
-INIT = {"scale": "stage1_search"}
-"""The zoo stage a variant continues (default: stage1/, the `fast` nets): init_dir."""
+FROM_WIDE = ("scale",)
+"""Variants that continue the zoo's stage1_search/ (`wide`) nets and are scored against
+them; the others continue its stage1/ (`fast`) nets (init_dir)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
           "wider": "windows 0.8-1.3x the default side, centre within +-12% of it",
           "scale": "windows 0.7-1.4x the default side, centre within +-8% of it, "
@@ -66,10 +67,8 @@ def search_dir(run: Path, obj: int) -> Path:
 
 
 def init_dir(zoo_run: Path, variant: str, obj: int) -> Path:
-    """The zoo net the variant's net of obj continues (INIT)."""
-    if INIT.get(variant) == "stage1_search":
-        return search_dir(zoo_run, obj)
-    return stage1_dir(zoo_run, obj)
+    """The zoo net the variant's net of obj continues (FROM_WIDE)."""
+    return (search_dir if variant in FROM_WIDE else stage1_dir)(zoo_run, obj)
 
 
 def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
@@ -146,8 +145,7 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
 
     data = dataset("lmo-tiny")
     run = run_dir(work, variant)
-    # a variant that continues the zoo's wide nets is scored against them (INIT)
-    on_wide = INIT.get(variant) == "stage1_search"
+    on_wide = variant in FROM_WIDE  # scored against the zoo's wide nets it continues
     base_name = "zoo wide" if on_wide else "zoo"
     base = scores(DEFAULT_RUN, data, split, True) if on_wide else scores(run, data, split, False)
     wide = scores(run, data, split, True)
