@@ -7,7 +7,11 @@ both modes with paired-bootstrap intervals. Writes docs/tables/detection.{md,csv
     python experiments/detection.py               # the test table, scored once
 
 Instances: every lmo-tiny instance at least 10% visible (BOP19's targets, as every table);
-recall is also given on those at least half visible (the issue's criterion). Absent
+recall is also given on those at least half visible (the issue's criterion), of the
+search's box and of the final box (final_box_iou: the pose's silhouette box where it
+agrees with the search's). The absent call is the pipeline's (Estimator.presence: the
+detector's score verified by stage 1's confidence on the window); the notes give the
+search's score alone on the same frames beside it. Absent
 frames, where the object is certainly not: ABSENT_FRAMES frames of clutter alone
 (synth/backgrounds.py, the generator of the datasets' backgrounds; seeds of their own per
 split), and for objects outside lm-tiny's library (4 and 5) lm-tiny's frames of the split,
@@ -54,22 +58,41 @@ def clutter_frames(split: str, n: int = ABSENT_FRAMES):
 
 
 def absent_scores(est, K, obj_id: int, split: str, other: Path | None) -> dict:
-    """The search's best score for obj_id on frames without it: {"clutter": [...],
-    "others": [...]} (others: up to ABSENT_FRAMES frames of the dataset `other`'s split,
-    whose library lacks obj_id; empty when other is None)."""
+    """obj_id's search on frames without it: {"clutter": [(the search's best score, the
+    pipeline's presence score (Estimator.search_presence)), ...], "others": [...]} (others:
+    up to ABSENT_FRAMES frames of the dataset `other`'s split, whose library lacks obj_id;
+    empty when other is None)."""
     from hmapjax import bop
 
-    out = {"clutter": [est.search_window(rgb, K, obj_id)[1]
-                       for rgb in clutter_frames(split)], "others": []}
+    def call(rgb, K):
+        _, score, p, _ = est.search_presence(rgb, K, obj_id)
+        return score, p
+
+    out = {"clutter": [call(rgb, K) for rgb in clutter_frames(split)], "others": []}
     if other is None:
         return out
     for scene in bop.load_split(other, split):
         for im in scene.images.values():
-            rgb = bop.load_image(scene.path, im.im_id)
-            out["others"].append(est.search_window(rgb, im.K, obj_id)[1])
+            out["others"].append(call(bop.load_image(scene.path, im.im_id), im.K))
             if len(out["others"]) == ABSENT_FRAMES:
                 return out
     return out
+
+
+def final_box_iou(r, model, method: str = "deephmap") -> np.ndarray:
+    """(W,) IoU with the GT bbox_obj of each search instance's final box: the silhouette
+    box of the method's pose (tracking.pose_box, the GT box's convention) where the pose is
+    valid and its box overlaps the search's box by IoU >= 0.5, else the search's box."""
+    from hmapjax import metrics
+    from hmapjax.pipeline.tracking import pose_box
+
+    s, p = r.search, r.poses[method]
+    boxes = np.asarray(s["boxes"], np.float32).copy()
+    for i in range(len(boxes)):
+        b = pose_box(model.vertices, p["R"][i], p["t"][i], r.K[i]) if p["ok"][i] else None
+        if b is not None and float(metrics.box_iou(b, boxes[i])) >= 0.5:
+            boxes[i] = b
+    return np.asarray(metrics.box_iou(boxes, np.asarray(s["gt_boxes"], np.float32)))
 
 
 def frame_times(est, root: Path, obj_id: int, split: str, frames: int = TIME_FRAMES) -> dict:
@@ -126,6 +149,21 @@ def _searcher(est) -> str:
     return "the detector"
 
 
+def _absent_call(est, threshold: float) -> str:
+    """How the run calls an object absent, for the notes."""
+    if est.search_config.verify and est.detector is not None:
+        return ("the geometric mean of the detector's score and stage 1's confidence on the "
+                f"window (search.presence) under {threshold:g}")
+    return f"the search's score under {threshold:g}"
+
+
+def _errors(present, absent, threshold: float) -> str:
+    """Both kinds of error of an absent threshold, for the notes."""
+    return (f"{int((present < threshold).sum())} of {len(present)} present instances called "
+            f"absent, {int((absent >= threshold).sum())} of {len(absent)} absent frames "
+            "called present")
+
+
 def _fp(row, kind: str) -> str:
     n = row[f"absent_{kind}"]
     return f"{100 * row[f'fp_{kind}']:.1f}% of {n:.0f}" if n else "-"
@@ -164,16 +202,20 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         half = r.visib >= 0.5
         fp = absent_scores(est, K, o, split, None if o in other_ids or not other else other)
         absent_all += fp["clutter"] + fp["others"]
-        present_scores += list(s["scores"][half])
+        present_scores += list(zip(s["scores"][half], s["presence"][half], strict=True))
+        final = final_box_iou(r, ev["search"].models[o])
         times = frame_times(est, data, o, split, time_frames)
         row = {"obj_id": o, "instances": len(s["iou"]),
                "recall_visib50": float(np.mean(s["iou"][half] >= 0.5)),
                "instances_visib50": int(half.sum()),
                "recall": float(np.mean(s["iou"] >= 0.5)),
+               "recall_final_visib50": float(np.mean(final[half] >= 0.5)),
                "corners_in_window": float(np.mean(_inside(r.uv_gt, 128))),
                "present": float(np.mean(s["present"])),
-               **{f"fp_{k}": float(np.mean(np.asarray(v) >= thr)) if v else float("nan")
-                  for k, v in fp.items()},
+               **{f"fp_{k}": float(np.mean(np.asarray(v)[:, 1] >= s["threshold"]))
+                  if v else float("nan") for k, v in fp.items()},
+               **{f"fp_{k}_search_alone": float(np.mean(np.asarray(v)[:, 0] >= thr))
+                  if v else float("nan") for k, v in fp.items()},
                **{f"absent_{k}": len(v) for k, v in fp.items()},
                "search_ms": times["search"], "whole_ms": times["whole"],
                "oracle_ms": times["oracle"], "ratio": times["whole"] / times["oracle"]}
@@ -190,7 +232,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0] if k != "obj_id"}
     rows.append({"obj_id": "mean", **mean})
     head = ["object", "instances", "recall (>= 50% visible)", "recall (all)",
-            "corners in window", "false positives: clutter frames",
+            "recall, final box (>= 50% visible)", "corners in window",
+            "false positives: clutter frames",
             "false positives: frames of other objects", "search ms",
             "whole frame ms", "oracle ms", "whole / oracle",
             "DeepHMap 2D 5 px oracle / search", "DeepHMap++ 2D 5 px oracle / search",
@@ -199,6 +242,7 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     for r in rows:
         cells = [str(r["obj_id"]), f"{r['instances']:.0f}",
                  f"{100 * r['recall_visib50']:.1f}%", f"{100 * r['recall']:.1f}%",
+                 f"{100 * r['recall_final_visib50']:.1f}%",
                  f"{100 * r['corners_in_window']:.1f}%",
                  _fp(r, "clutter"), _fp(r, "others"),
                  f"{r['search_ms']:.0f}", f"{r['whole_ms']:.0f}", f"{r['oracle_ms']:.0f}",
@@ -207,18 +251,24 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
                      ("deephmap", "add_0.1d"), ("deephmappp", "add_0.1d")):
             cells.append(f"{100 * r[f'{m}_{k}_oracle']:.1f}% / {100 * r[f'{m}_{k}_search']:.1f}%")
         lines.append("| " + " | ".join(cells) + " |")
-    pres = np.asarray(present_scores)
-    absn = np.asarray(absent_all if absent_all else [np.nan])
+    pres_all = np.asarray(present_scores, np.float64).reshape(-1, 2)
+    absn_all = np.asarray(absent_all, np.float64).reshape(-1, 2)
+    pres, absn = pres_all[:, 1], absn_all[:, 1]  # the pipeline's presence scores
+    (vthr,) = {float(r.search["threshold"]) for r in ev["search"].objects.values()}
     notes = [
         f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
-        f"{_searcher(est)} (pipeline/search.py), absent threshold {thr:g}. Poses: the same "
-        "instances in both modes; an instance the search calls absent is a failure.",
+        f"{_searcher(est)} (pipeline/search.py); the absent call: {_absent_call(est, vthr)}. "
+        "Poses: the same instances in both modes; an instance called absent is a failure. "
+        "Final box: the silhouette box of DeepHMap's pose where it overlaps the search's "
+        "box by IoU >= 0.5, else the search's box (final_box_iou).",
         "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
         + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
-        f"Scores: present instances (>= 50% visible) median {np.median(pres):.2f} "
+        f"Presence scores: present instances (>= 50% visible) median {np.median(pres):.2f} "
         f"(5th percentile {np.percentile(pres, 5):.2f}); absent frames median "
         f"{np.median(absn):.2f} (95th percentile {np.percentile(absn, 95):.2f}); the "
-        f"threshold with the fewest errors on them: {best_threshold(pres, absn):.2f}.",
+        f"threshold with the fewest errors on them: {best_threshold(pres, absn):.2f}; at "
+        f"{vthr:g}: {_errors(pres, absn, vthr)}. The search's score alone (threshold "
+        f"{thr:g}) on the same frames: {_errors(pres_all[:, 0], absn_all[:, 0], thr)}.",
         "Boxes against the GT bbox_obj, instances >= 50% visible (10th / 50th / 90th "
         "percentile): centre error / the GT's longer side {}; size ratio {}; aspect ratio "
         "over the GT's {}.".format(
@@ -233,8 +283,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         "GTX 1080 Ti."]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     axes[0].hist([pres, absn], bins=20, range=(0, 1), label=["object present", "absent"])
-    axes[0].axvline(thr, color="k", ls="--", label=f"threshold {thr:g}")
-    axes[0].set(xlabel="search score", ylabel="frames", title=f"search scores ({split})")
+    axes[0].axvline(vthr, color="k", ls="--", label=f"threshold {vthr:g}")
+    axes[0].set(xlabel="presence score", ylabel="frames", title=f"presence ({split})")
     axes[0].legend()
     ious = np.concatenate([r.search["iou"] for r in ev["search"].objects.values()])
     axes[1].hist(ious, bins=20, range=(0, 1))

@@ -61,7 +61,9 @@ def depth_ratios(est, run: Path, data: Path, split: str, factor: float):
     from hmapjax.pipeline.report import correct
 
     boxes = {o: iter(moved_boxes(data, split, o, 0.0, factor)) for o in est.stage1}
-    est = dataclasses.replace(est)
+    # every window posed: no absent call (verify off, score 1)
+    est = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
+                                                                     verify=False))
     est.search_window = lambda rgb, K, o: (next(boxes[o]), 1.0)
     ev = harness.evaluate(run, data, split, methods=["deephmap"], timings=False,
                           windows="search", estimator=est, progress=False)

@@ -40,20 +40,26 @@ ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refi
               "models_info.json")
 VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
                                   "--config.heatmap.shift_jitter=0.12"],
-            "scale": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"]}
+            "scale": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"],
+            "scale2": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"]}
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
 within +-8%, the search's val errors' ~90th percentiles) and the alternatives tried beside
 it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12%) and
 `scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the zoo's `wide` net, FROM_WIDE), a stage
 1 pushed to read the object's size from its pixels rather than from the window
-(experiments/scale_following.py measures how much its poses follow the window)."""
-FROM_WIDE = ("scale",)
+(experiments/scale_following.py measures how much its poses follow the window); `scale2`
+(session 19: `scale`'s nets continued 3000 more steps, the same windows, FROM_VARIANT)."""
+FROM_WIDE = ("scale", "scale2")
 """Variants that continue the zoo's stage1_search/ (`wide`) nets and are scored against
 them; the others continue its stage1/ (`fast`) nets (init_dir)."""
+FROM_VARIANT = {"scale2": "scale"}
+"""Variants that continue another variant's nets (WORK/<it>-run, trained first)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
           "wider": "windows 0.8-1.3x the default side, centre within +-12% of it",
           "scale": "windows 0.7-1.4x the default side, centre within +-8% of it, "
-                   "3000 steps from the zoo's wide net"}
+                   "3000 steps from the zoo's wide net",
+          "scale2": "windows 0.7-1.4x the default side, centre within +-8% of it, "
+                    "6000 steps from the zoo's wide net (scale's nets, 3000 more)"}
 COMMAND = "python experiments/stage1_wide.py"
 
 
@@ -66,8 +72,11 @@ def search_dir(run: Path, obj: int) -> Path:
     return run / "stage1_search" / f"obj_{obj:06d}"
 
 
-def init_dir(zoo_run: Path, variant: str, obj: int) -> Path:
-    """The zoo net the variant's net of obj continues (FROM_WIDE)."""
+def init_dir(zoo_run: Path, variant: str, obj: int, work: Path = WORK) -> Path:
+    """The net the variant's net of obj continues: another variant's (FROM_VARIANT), or
+    the zoo's (FROM_WIDE: its stage1_search/ net, else its stage1/ one)."""
+    if variant in FROM_VARIANT:
+        return search_dir(run_dir(work, FROM_VARIANT[variant]), obj)
     return (search_dir if variant in FROM_WIDE else stage1_dir)(zoo_run, obj)
 
 
@@ -83,7 +92,7 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
         over = [f"--config.heatmap.dataset={data}", "--config.heatmap.synth_preset=",
                 f"--config.heatmap.obj_id={obj}", "--config.heatmap.eval_splits=('val',)",
                 "--config.heatmap.eval_windows=0", "--config.heatmap.eval_datasets=('',)",
-                f"--config.heatmap.init_from={init_dir(zoo_run, variant, obj)}",
+                f"--config.heatmap.init_from={init_dir(zoo_run, variant, obj, work)}",
                 *VARIANTS[variant]]
         _timed(work / "times", ("" if variant == "wide" else f"{variant}/")
                + f"stage1_search/obj_{obj:06d}",

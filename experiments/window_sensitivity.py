@@ -71,8 +71,10 @@ def run(run_dir=DEFAULT_RUN, split: str = "val", data: Path | None = None, out: 
                 for m in METHODS}
 
     base = score("oracle")
-    search_window = est.search_window
+    search_window, config = est.search_window, est.search_config
     results = {}
+    # the moved GT boxes are posed whatever stage 1 sees: no absent call (verify off, score 1)
+    est.search_config = dataclasses.replace(config, verify=False)
     for shift, scale in PERTURBATIONS:
         boxes = {o: iter(moved_boxes(data, split, o, shift, scale)) for o in est.stage1}
         est.search_window = lambda rgb, K, o, boxes=boxes: (next(boxes[o]), 1.0)
@@ -80,7 +82,7 @@ def run(run_dir=DEFAULT_RUN, split: str = "val", data: Path | None = None, out: 
             score("search")
         log(list(results)[-1], {m: f"{100 * v.mean():.1f}" for m, v in results[
             list(results)[-1]].items()})
-    est.search_window = search_window
+    est.search_window, est.search_config = search_window, config
     results["the search's boxes (zoo detector; absent calls are failures)"] = score("search")
     head = ["windows", "instances"] + [f"{m} 2D 5 px" for m in ("DeepHMap", "DeepHMap++")] \
         + [f"{m} - GT box [95% CI]" for m in ("DeepHMap", "DeepHMap++")]

@@ -105,6 +105,30 @@ def test_nms_keeps_the_best_of_overlapping_boxes():
     assert search.nms(boxes, scores, 0.99, 5) == [1, 3, 0, 2]
 
 
+def test_presence_is_the_geometric_mean_of_the_search_score_and_stage1s_peaks():
+    # hand-made heatmaps (2 windows, 4x4, 8 channels): window 0's channel c peaks at c / 10,
+    # window 1's at 0.8 but one channel all negative (its clipped peak counts as 0)
+    hm = np.zeros((2, 4, 4, 8), np.float32)
+    for c in range(8):
+        hm[0, c % 4, 1, c] = c / 10
+        hm[1, 2, c % 4, c] = 0.8
+    hm[1, ..., 5] = -0.3
+    conf = search.window_confidence(hm)
+    np.testing.assert_allclose(conf, [np.mean(np.arange(8) / 10), 0.8 * 7 / 8], rtol=1e-6)
+    cfg = search.SearchConfig()
+    p, thr = search.presence([0.9, 0.15], conf, cfg)
+    np.testing.assert_allclose(p, [np.sqrt(0.9 * 0.35), np.sqrt(0.15 * 0.7)], rtol=1e-6)
+    assert thr == cfg.verified_threshold == 0.36
+    assert list(p >= thr) == [True, False]  # 0.561 and 0.324
+    # the search's score alone: a stage-1 search's scores (verified False) or verify off
+    import dataclasses
+
+    for args in ((cfg, False), (dataclasses.replace(cfg, verify=False), True)):
+        p, thr = search.presence([0.9, 0.15], conf, *args)
+        np.testing.assert_allclose(p, [0.9, 0.15])
+        assert thr == cfg.absent_threshold == 0.46
+
+
 def test_candidate_windows_tile_the_frame_at_each_depth():
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     cfg = search.SearchConfig(depths=(1000.0, 500.0), stride=0.5)
@@ -266,16 +290,21 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
         np.testing.assert_allclose(every[o].boxes, one.boxes, atol=1e-4)
         np.testing.assert_allclose(every[o].scores, one.scores, atol=1e-6)
     K = next(bop.iter_instances(lmo_tiny, "val", 1, 0.0))[1].K
-    called = []  # clutter alone: which (frame, object) the search calls present
+    called, verified = [], []  # clutter alone: which (frame, object) is called present
     for seed in range(4):
         rgb = np.asarray(background(jax.random.key(100 + seed), 480, 640))
         for o in range(1, 6):
             _, score = est.search_window(rgb, K, o)
             if search.present(score, est.search_config):
                 called.append((seed, o))
-    # pinned: 16 of the 20 absent (frame 1 for every object); the 4 false positives are
-    # the detector's measured rate on clutter (docs/results.md, "Detection mode")
+            _, _, p, thr = zoo_estimator.search_presence(rgb, K, o)  # the pipeline's call
+            if p >= thr:
+                verified.append((seed, o))
+    # pinned: the detector's score alone calls 16 of the 20 absent (frame 1 for every
+    # object); its 4 false positives are its measured rate on clutter; verified by stage
+    # 1's peaks on the refined box's window (the pipeline's call), none is called present
     assert called == [(0, 4), (2, 1), (2, 3), (3, 3)], called
+    assert verified == [], verified
 
 
 def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tiny,
@@ -301,12 +330,18 @@ def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tin
     gts = [g.info.bbox_obj for *_, g in bop.iter_instances(lmo_tiny, "val", 2, 0.1)]
     np.testing.assert_allclose(s["gt_boxes"], gts)
     for i, (sdir, im, _, g) in enumerate(bop.iter_instances(lmo_tiny, "val", 2, 0.1)):
-        box, score = zoo_estimator.search_window(bop.load_image(sdir, im.im_id), im.K, 2)
+        rgb = bop.load_image(sdir, im.im_id)
+        box, score = zoo_estimator.search_window(rgb, im.K, 2)
         np.testing.assert_allclose(s["boxes"][i], box, atol=1e-3)
         np.testing.assert_allclose(s["iou"][i], metrics.box_iou(box, g.info.bbox_obj), 1e-5)
-        assert s["present"][i] == search.present(score, est.search_config)
+        # the absent call: the detector's score and stage 1's peaks on the window, numpy
+        w, A = est.windows(rgb, im.K, 2, [box])
+        peaks = np.asarray(est.heatmaps(2, w, A, searched=True)[0][0]).max((0, 1))
+        p = np.sqrt(score * np.maximum(peaks, 0).mean())
+        np.testing.assert_allclose(s["presence"][i], p, rtol=1e-4)
+        assert s["present"][i] == (p >= est.search_config.verified_threshold)
     assert ev.windows == "search" and len(s["ms"]) == len(gts)
-    assert s["present"].any()
+    assert s["present"].any() and est.search_config.verify
     from hmapjax.pipeline import report
 
     summary = report.write_results(ev, tmp_path)  # the report says the mode, adds recall
@@ -317,7 +352,7 @@ def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tin
     assert f"recall (IoU >= 0.5 with the GT bbox_obj) {100 * np.mean(s['iou'] >= 0.5):.1f}%" in md
     # every call "absent" (a threshold no score reaches): every instance a failure
     never = dataclasses.replace(est, search_config=dataclasses.replace(
-        est.search_config, absent_threshold=1.01))
+        est.search_config, verified_threshold=1.01))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ev = harness.evaluate("zoo/lmo-tiny", lmo_tiny, "val", methods=["deephmap"],

@@ -23,7 +23,8 @@ say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; w
 box, `search` finds one (pipeline/search.py, detection mode): the run's detector when it
 has one (a `detector/` workdir of task detector; its boxes then moved by the box refiner
 when there is a `refiner/` workdir), else stage 1's own coarse-to-fine sliding-window
-search; `search_window` is its best box and score. The search's windows go through the
+search; `search_window` is its best box and score, and `presence` the absent call made
+once stage 1 has seen that box's window (search.presence). The search's windows go through the
 object's `stage1_search/obj_XXXXXX/` net when the run has one (task heatmap with
 heatmap.windows "search": trained on windows off like the search's boxes), else through
 its `stage1/` net.
@@ -277,8 +278,26 @@ class Estimator:
         return np.asarray(out[obj_id].boxes[0], np.float64)
 
     def search_window(self, image, K, obj_id: int):
-        """The search's best box (bbox xywh) and its score (search.present: is it there)."""
+        """The search's best box (bbox xywh) and its score (search.present: the search's own
+        call; the pipeline's is `presence`)."""
         return self.search(image, K, obj_id).best()
+
+    def presence(self, obj_id: int, scores, confidence):
+        """The pipeline's absent call on search windows: (presence scores (W,), threshold)
+        of obj_id's windows from the search's scores (W,) and stage 1's confidence on them
+        (W,) (search.window_confidence of their heatmaps; search.presence, verified where
+        the detector scored obj_id)."""
+        verified = self.detector is not None and obj_id in self.detector_channels
+        return search.presence(scores, confidence, self.search_config, verified)
+
+    def search_presence(self, image, K, obj_id: int):
+        """The search's best box in a frame (bbox xywh), its score, its presence score and
+        the threshold that must reach (`presence`: stage 1 run on the box's window)."""
+        box, score = self.search_window(image, K, obj_id)
+        w, A = self.windows(image, K, obj_id, [box])
+        hm, _ = self.heatmaps(obj_id, w, A, searched=True)
+        p, thr = self.presence(obj_id, [score], search.window_confidence(hm))
+        return box, score, float(p[0]), thr
 
     # -- the pipeline -----------------------------------------------------------------------
     def predict(self, image, K, obj_ids, boxes=None, methods=None, seed: int = 0) -> dict:
@@ -329,12 +348,11 @@ class Estimator:
             self.nets(obj_id, m)  # a CorrNet of another box: an error
             be.check_method(m, self.methods_for_object(obj_id))
         t0 = time.perf_counter()
-        found, present = [], np.ones(len(boxes), bool)
+        found, scores = [], np.full(len(boxes), np.nan)
         searched = searched or [None] * len(boxes)
         for i, (im, b, sr) in enumerate(zip(images, boxes, searched, strict=True)):
-            if b is None:  # detection mode: an object the search calls absent is not valid
-                b, score = sr if sr is not None else self.search_window(im, K, obj_id)
-                present[i] = search.present(score, self.search_config)
+            if b is None:  # detection mode: the search's box and score
+                b, scores[i] = sr if sr is not None else self.search_window(im, K, obj_id)
             found.append(b)
         if any(b is None and sr is None for b, sr in zip(boxes, searched, strict=True)):
             times["search"] = times.get("search", 0.0) + 1e3 * (time.perf_counter() - t0)
@@ -357,6 +375,11 @@ class Estimator:
                                            np.flatnonzero(by_search)]), kind="stable")
         hm = jax.block_until_ready(jnp.concatenate(hm)[order])
         A = jnp.concatenate(A)[order]
+        present = np.ones(len(boxes), bool)  # an object called absent is not valid
+        idx = np.flatnonzero(by_search)
+        if idx.size:
+            p, thr = self.presence(obj_id, scores[idx], search.window_confidence(hm[idx]))
+            present[idx] = p >= thr
         times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
         corners = self.models_info[obj_id].corners
         Ks = np.broadcast_to(K, (len(wins), 3, 3))

@@ -12,8 +12,9 @@ the ADD-S AUC (VOCap, 0.1 m). pipeline/report.py writes the files.
 
 windows="search" is *detection mode*: each instance's window is cut around the box the
 run's search finds in its frame (Estimator.search: its detector, else stage 1 alone)
-instead of the GT box; an instance whose best score is under the absent threshold
-(search.present) counts as a failure for every method, and the report adds the search's
+instead of the GT box; an instance the pipeline calls absent (Estimator.presence: the
+search's score verified by stage 1's confidence on the window) counts as a failure for
+every method, and the report adds the search's
 recall (IoU >= 0.5 with the GT bbox_obj) and its time per frame.
 """
 
@@ -193,8 +194,11 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
                            np.asarray(hm[:keep_heatmaps]), A_np, s1_ms)
         found = np.ones(W, bool)
         if windows == "search":
-            found = np.array([search.present(x, est.search_config) for x in win.scores])
+            conf = search.window_confidence(hm)
+            presence, thr = est.presence(obj_id, win.scores, conf)
+            found = presence >= thr
             res.search = {"boxes": win.boxes, "gt_boxes": win.gt_boxes, "scores": win.scores,
+                          "confidence": conf, "presence": presence, "threshold": thr,
                           "present": found, "ms": search_ms,
                           "iou": np.asarray(metrics.box_iou(win.boxes, win.gt_boxes))}
         corners = info[obj_id].corners

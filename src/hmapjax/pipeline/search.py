@@ -20,9 +20,13 @@ windows:
   its object, and its peaks are as strong on clutter.
 
 Both return `Detections`: boxes (k,4) bbox xywh in frame px (before the window's
-DEFAULT_SCALE), scores (k,) best first. `present(score, threshold)` is the "object
-absent" decision: a best score under the threshold (chosen on val frames with and without
-the object, SearchConfig.absent_threshold) says the object is not in the frame.
+DEFAULT_SCALE), scores (k,) best first. `present(score, config)` is the search's own
+"object absent" decision: a best score under SearchConfig.absent_threshold (chosen on val
+frames with and without the object) says the object is not in the frame. The pipeline
+(Estimator.predict, harness.evaluate) decides after stage 1 has seen the best box's window:
+`presence` verifies a detector's score with stage 1's confidence on that window
+(`window_confidence`: the mean of its merged heatmaps' 8 channel peaks), their geometric
+mean against SearchConfig.verified_threshold (`verified`).
 """
 
 from __future__ import annotations
@@ -65,6 +69,8 @@ class SearchConfig:
     nms_iou: float = 0.3
     absent_threshold: float = 0.46
     refine: int = 1
+    verify: bool = True
+    verified_threshold: float = 0.36
 
 
 class Detections(NamedTuple):
@@ -76,8 +82,29 @@ class Detections(NamedTuple):
 
 
 def present(score: float, config: SearchConfig) -> bool:
-    """The object is in the frame: its best search score reaches the absent threshold."""
+    """The search's own call: the object is in the frame, its best search score reaches
+    the absent threshold."""
     return bool(score >= config.absent_threshold)
+
+
+def window_confidence(heatmaps) -> np.ndarray:
+    """Stage 1's confidence on each window (W,): the clipped mean (window_score) of its
+    merged heatmaps' (W,h,w,8) 8 channel peaks."""
+    h = np.asarray(heatmaps, np.float32)
+    return np.asarray(window_score(h.reshape(h.shape[0], -1, h.shape[-1]).max(1)))
+
+
+def presence(scores, confidence, config: SearchConfig, verified: bool = True):
+    """The pipeline's presence score of each window (W,) and its threshold: with
+    config.verify and verified (a detector's scores), the geometric mean of the search's
+    scores (W,) and stage 1's confidence (W,) on those windows (window_confidence), against
+    verified_threshold; else the search's scores against absent_threshold. The object is
+    present where the score reaches the threshold."""
+    s = np.asarray(scores, np.float64)
+    if config.verify and verified:
+        c = np.maximum(np.asarray(confidence, np.float64), 0.0)
+        return np.sqrt(np.maximum(s, 0.0) * c), config.verified_threshold
+    return s, config.absent_threshold
 
 
 def nms(boxes, scores, iou: float, k: int):
