@@ -164,6 +164,16 @@ def _errors(present, absent, threshold: float) -> str:
             "called present")
 
 
+def _gap_split(oracle, search, hit) -> str:
+    """The search - oracle difference split between the instances the search found (called
+    present, IoU >= 0.5) and the others, for the notes."""
+    a, b = np.concatenate(oracle).astype(float), np.concatenate(search).astype(float)
+    d = 100 * (b - a) / len(a)
+    return (f"{d[hit].sum():+.1f} on the {int(hit.sum())} found (present, IoU >= 0.5; oracle "
+            f"{100 * a[hit].mean():.1f}%), {d[~hit].sum():+.1f} on the {int((~hit).sum())} "
+            f"others (oracle {100 * a[~hit].mean():.1f}%)")
+
+
 def _fp(row, kind: str) -> str:
     n = row[f"absent_{kind}"]
     return f"{100 * row[f'fp_{kind}']:.1f}% of {n:.0f}" if n else "-"
@@ -229,6 +239,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         rows.append(row)
     ci = {mk: paired_bootstrap(np.concatenate(a), np.concatenate(b))
           for mk, (a, b) in pooled.items()}
+    hit = np.concatenate([(r.search["iou"] >= 0.5) & r.search["present"]
+                          for r in ev["search"].objects.values()])
     mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0] if k != "obj_id"}
     rows.append({"obj_id": "mean", **mean})
     head = ["object", "instances", "recall (>= 50% visible)", "recall (all)",
@@ -263,6 +275,9 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         "box by IoU >= 0.5, else the search's box (final_box_iou).",
         "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
         + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
+        "Where the 2-D 5 px gap lies (points of all instances, pooled): "
+        + "; ".join(f"{m} {_gap_split(*pooled[(m, 'proj2d_5px')], hit)}" for m in METHODS)
+        + ".",
         f"Presence scores: present instances (>= 50% visible) median {np.median(pres):.2f} "
         f"(5th percentile {np.percentile(pres, 5):.2f}); absent frames median "
         f"{np.median(absn):.2f} (95th percentile {np.percentile(absn, 95):.2f}); the "
