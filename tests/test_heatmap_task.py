@@ -199,3 +199,36 @@ def test_wide_crops_and_init_from_a_trained_run(lmo_tiny, tmp_path):
     c.heatmap.model = "cpu"
     with pytest.raises(ValueError, match="init_from=.*src: its net is not this config's"):
         HeatmapTask(c).init_model(c, nnx.Rngs(0))
+
+
+def test_init_from_a_training_workdir_under_the_train_loops_traces(tmp_path):
+    """heatmap.init_from a workdir of orbax checkpoints (a run still training, not an
+    export): the train loop builds the state under eval_shape and jit, where a checkpoint
+    cannot be read into tracers; the state starts at the checkpoint's parameters."""
+    import heatmap
+    import optax
+
+    from hmapjax.ckpt import Checkpoints
+    from hmapjax.models.hourglass import Hourglass
+    from hmapjax.runs import write_config
+    from hmapjax.train.heatmap_task import HeatmapTask
+    from hmapjax.train.loop import state_maker
+
+    c = heatmap.get_config("test")
+    source = Hourglass(HeatmapTask(c).net, rngs=nnx.Rngs(7))
+    _, params, rest = nnx.split(source, nnx.Param, ...)
+    src = tmp_path / "src"
+    write_config(src, c.to_json())
+    with Checkpoints(src / "checkpoints", keep=2) as ck:
+        ck.save(40, {"step": np.int32(40), "params": params, "rest": rest})
+    c.heatmap.init_from = str(src)
+    task = HeatmapTask(c)
+    graphdef, make_state = state_maker(task, c, optax.sgd(0.1))
+    state = jax.jit(make_state)()
+    got = jax.tree.leaves(state.params)
+    want = jax.tree.leaves(params)
+    fresh = jax.tree.leaves(nnx.state(Hourglass(task.net, rngs=nnx.Rngs(0)), nnx.Param))
+    assert len(got) == len(want) > 0
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    assert sum(not np.array_equal(w, f) for w, f in zip(want, fresh, strict=True)) > len(want) // 3

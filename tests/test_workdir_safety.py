@@ -243,3 +243,21 @@ def test_a_truncated_metrics_file_leaves_its_step_unranked(three, tmp_path):
         assert c.all_steps() == [1, 2, 3] and c.best_step() == 1
         step, tree = c.restore_latest(_tree(0))  # its arrays are whole
         assert step == 3 and int(tree["n"]["b"]) == 3
+
+
+def test_intact_checkpoints_that_do_not_restore_are_not_called_damaged(tmp_path):
+    # the target of other shapes: the restore fails, no file is damaged, so the error
+    # must not advise moving the (intact) steps away
+    import jax
+    import jax.numpy as jnp
+
+    with Checkpoints(tmp_path, keep=2) as c:
+        c.save(1, {"w": jnp.ones((4,))})
+        c.save(2, {"w": jnp.full((4,), 2.0)})
+    with Checkpoints(tmp_path, keep=2) as c, pytest.raises(CheckpointError) as e:
+        c.restore_latest({"w": jax.ShapeDtypeStruct((5,), jnp.float32)})
+    msg = str(e.value)
+    assert msg.startswith(f"no checkpoint in {tmp_path} restores; tried step 2 (no damaged "
+                          f"file found in {tmp_path / '2'}: "), msg
+    assert "Move the damaged" not in msg and "keep them and fix the caller" in msg
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.isdigit()) == ["1", "2"]

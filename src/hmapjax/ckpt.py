@@ -250,25 +250,30 @@ class Checkpoints:
             try:
                 state = self.restore(step, target, partial=partial)
             except RESTORE_ERRORS as e:
-                failures.append((step, self._why(step, e)))
+                failures.append((step, *self._why(step, e)))
                 continue
-            for bad, why in failures:
+            for bad, why, _ in failures:
                 warnings.warn(f"checkpoint step {bad} in {self.directory} is skipped, it does "
                               f"not restore ({why}); using step {step} instead",
                               DamagedCheckpointWarning, stacklevel=3)
             return step, state
         if failures:
+            advice = (". Move the damaged step folders away (or delete the workdir to start "
+                      "over)" if any(d for *_, d in failures) else
+                      ". No file of them is damaged: the checkpoints may be intact and the "
+                      "restore itself failed (a target of other shapes, or a restore under a "
+                      "jax trace); keep them and fix the caller")
             raise CheckpointError(
                 f"no checkpoint in {self.directory} restores; tried "
-                + "; ".join(f"step {bad} ({why})" for bad, why in failures)
-                + ". Move the damaged step folders away (or delete the workdir to start over)")
+                + "; ".join(f"step {bad} ({why})" for bad, why, _ in failures) + advice)
         return None, None
 
-    def _why(self, step: int, e: Exception) -> str:
+    def _why(self, step: int, e: Exception) -> tuple[str, bool]:
+        """(why step does not restore, for the messages; whether a file of it is damaged)."""
         files = damaged_files(self.directory / str(step), e)
         where = (f"damaged file {', '.join(map(str, files))}" if files
                  else f"no damaged file found in {self.directory / str(step)}")
-        return f"{where}: {_short(e)}"
+        return f"{where}: {_short(e)}", bool(files)
 
     def restore_latest(self, target, *, partial: bool = False):
         """(step, state) of the newest checkpoint that restores (older ones are tried when

@@ -105,6 +105,7 @@ class HeatmapTask:
                              "canvas (heatmap.arch.canvas) do not combine")
         self.pool = None
         self.eval_sets = []
+        self._init = None  # init_from's (graphdef, state), restored once
 
     # -- host side ------------------------------------------------------------------------
     def prepare(self, config, workdir):
@@ -142,13 +143,18 @@ class HeatmapTask:
     def init_model(self, config, rngs: nnx.Rngs):
         if not self.hc.init_from:
             return Hourglass(self.net, rngs=rngs)
-        from hmapjax import runs
+        if self._init is None:
+            from hmapjax import runs
 
-        start = runs.restore_params(self.hc.init_from, task="heatmap")
-        if hourglass.from_config(start.config["heatmap"]) != self.net:
-            raise ValueError(f"config.heatmap.init_from={self.hc.init_from}: its net is not "
-                             f"this config's (heatmap.model / heatmap.arch differ)")
-        return start.model
+            # the train loop calls this under eval_shape and jit: restored eagerly (an orbax
+            # checkpoint cannot be read into tracers), once
+            with jax.ensure_compile_time_eval():
+                start = runs.restore_params(self.hc.init_from, task="heatmap")
+            if hourglass.from_config(start.config["heatmap"]) != self.net:
+                raise ValueError(f"config.heatmap.init_from={self.hc.init_from}: its net is "
+                                 f"not this config's (heatmap.model / heatmap.arch differ)")
+            self._init = nnx.split(start.model)
+        return nnx.merge(*self._init)
 
     # -- device side ----------------------------------------------------------------------
     def batch(self, config, key, step):
