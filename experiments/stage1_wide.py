@@ -4,7 +4,7 @@ instances in both modes.
 
     python experiments/stage1_wide.py train [--variant wider]  # ~4 min an object, resumable
     python experiments/stage1_wide.py eval [--split val|test] [--variant wider]
-    python experiments/stage1_wide.py export           # -> zoo/lmo-tiny/stage1_search/
+    python experiments/stage1_wide.py export [--variant scale2]  # -> zoo/lmo-tiny/stage1_search/
 
 train: experiments/heatmap.py:wide (WIDE_* there: window side 0.83-1.2x the default, centre
 within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of FROM_WIDE: from its
@@ -100,19 +100,36 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
     return run
 
 
-def export(work: Path = WORK, dest: Path = DEFAULT_RUN, log=print) -> Path:
-    """The wide nets added to the zoo run dest as stage1_search/obj_N."""
+def _train_command(variant: str) -> str:
+    """The commands that train the variant's nets, the ones it continues first."""
+    chain, v = [variant], variant
+    while v in FROM_VARIANT:
+        v = FROM_VARIANT[v]
+        chain.append(v)
+    if v in FROM_WIDE:  # it continues the zoo's wide nets
+        chain.append("wide")
+    return " && ".join(f"{COMMAND} train" + ("" if c == "wide" else f" --variant {c}")
+                       for c in reversed(chain))
+
+
+def export(work: Path = WORK, dest: Path = DEFAULT_RUN, variant: str = "wide",
+           log=print) -> Path:
+    """The variant's nets (default `wide`) added to the zoo run dest as stage1_search/obj_N;
+    the manifest's train_s is the variant's own training (not the nets it continued)."""
     from zoo import _git_commit, _train_s
 
     from hmapjax import zoo
 
+    flag = "" if variant == "wide" else f" --variant {variant}"
+
     def extra(rel, wd):
-        return {**_train_s(work, rel, wd), "commit": _git_commit(),
-                "command": f"{COMMAND} train && {COMMAND} export"}
+        return {**_train_s(work, ("" if variant == "wide" else f"{variant}/") + rel, wd),
+                "commit": _git_commit(),
+                "command": f"{_train_command(variant)} && {COMMAND} export{flag}"}
 
     for obj in OBJ_IDS:
         rel = f"stage1_search/obj_{obj:06d}"
-        path = zoo.add_stage(dest, search_dir(run_dir(work, "wide"), obj), rel, extra, log,
+        path = zoo.add_stage(dest, search_dir(run_dir(work, variant), obj), rel, extra, log,
                              relative_to=REPO)
     return path
 
@@ -205,7 +222,7 @@ def main(argv=None) -> int:
     if args.cmd == "train":
         print(f"wrote {train(variant=args.variant)}")
     elif args.cmd == "export":
-        print(f"wrote {export()}")
+        print(f"wrote {export(variant=args.variant)}")
     else:
         evaluate(args.split, args.variant)
     return 0
