@@ -149,9 +149,9 @@ def _searcher(est) -> str:
     return "the detector"
 
 
-def _absent_call(est, threshold: float) -> str:
+def _absent_call(verified: bool, threshold: float) -> str:
     """How the run calls an object absent, for the notes."""
-    if est.search_config.verify and est.detector is not None:
+    if verified:
         return ("the geometric mean of the detector's score and stage 1's confidence on the "
                 f"window (search.presence) under {threshold:g}")
     return f"the search's score under {threshold:g}"
@@ -266,10 +266,14 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     pres_all = np.asarray(present_scores, np.float64).reshape(-1, 2)
     absn_all = np.asarray(absent_all, np.float64).reshape(-1, 2)
     pres, absn = pres_all[:, 1], absn_all[:, 1]  # the pipeline's presence scores
-    (vthr,) = {float(r.search["threshold"]) for r in ev["search"].objects.values()}
+    verified = {bool(r.search["verified"]) for r in ev["search"].objects.values()}
+    if len(verified) != 1:
+        raise ValueError(f"{run_dir}: its detector searches some of the objects only; the "
+                         "table's absent call needs one kind for all of them")
+    vthr = float(next(iter(ev["search"].objects.values())).search["threshold"])
     notes = [
         f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
-        f"{_searcher(est)} (pipeline/search.py); the absent call: {_absent_call(est, vthr)}. "
+        f"{_searcher(est)} (pipeline/search.py); the absent call: {_absent_call(*verified, vthr)}. "
         "Poses: the same instances in both modes; an instance called absent is a failure. "
         "Final box: the silhouette box of DeepHMap's pose where it overlaps the search's "
         "box by IoU >= 0.5, else the search's box (final_box_iou).",

@@ -50,8 +50,9 @@ it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12
 (experiments/scale_following.py measures how much its poses follow the window); `scale2`
 (session 19: `scale`'s nets continued 3000 more steps, the same windows, FROM_VARIANT)."""
 FROM_WIDE = ("scale", "scale2")
-"""Variants that continue the zoo's stage1_search/ (`wide`) nets and are scored against
-them; the others continue its stage1/ (`fast`) nets (init_dir)."""
+"""Variants scored against the zoo's stage1_search/ (`wide`) nets; those not in
+FROM_VARIANT continue them, the others continue its stage1/ (`fast`) nets (init_dir). Once a
+variant is exported there, the zoo's stage1_search/ nets are that variant's."""
 FROM_VARIANT = {"scale2": "scale"}
 """Variants that continue another variant's nets (WORK/<it>-run, trained first)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
@@ -106,10 +107,11 @@ def _train_command(variant: str) -> str:
     while v in FROM_VARIANT:
         v = FROM_VARIANT[v]
         chain.append(v)
-    if v in FROM_WIDE:  # it continues the zoo's wide nets
-        chain.append("wide")
-    return " && ".join(f"{COMMAND} train" + ("" if c == "wide" else f" --variant {c}")
-                       for c in reversed(chain))
+    steps = [f"{COMMAND} train" + ("" if c == "wide" else f" --variant {c}")
+             for c in reversed(chain)]
+    if v in FROM_WIDE:  # it continues the zoo's wide nets: trained and exported first
+        steps = [f"{COMMAND} train", f"{COMMAND} export"] + steps
+    return " && ".join(steps)
 
 
 def export(work: Path = WORK, dest: Path = DEFAULT_RUN, variant: str = "wide",

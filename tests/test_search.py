@@ -4,6 +4,8 @@ detector task's batches."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -305,6 +307,11 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
     # 1's peaks on the refined box's window (the pipeline's call), none is called present
     assert called == [(0, 4), (2, 1), (2, 3), (3, 3)], called
     assert verified == [], verified
+    for o in range(1, 6):  # and it calls each object's most visible val instance present
+        sdir, im, _, g = max(bop.iter_instances(lmo_tiny, "val", o, 0.1),
+                             key=lambda x: x[3].info.visib_fract)
+        _, _, p, thr = zoo_estimator.search_presence(bop.load_image(sdir, im.im_id), im.K, o)
+        assert p >= thr, (o, p)
 
 
 def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tiny,
@@ -361,3 +368,31 @@ def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tin
     p = ev.objects[2].poses["deephmap"]
     assert not ev.objects[2].search["present"].any() and not p["ok"].any()
     assert np.all(np.isinf(p["proj2d_px"])) and np.all(np.isinf(p["add_mm"]))
+
+
+def test_predict_frames_calls_absent_a_searched_frame_its_score_and_stage1_do_not_reach(
+        lmo_tiny, zoo_estimator):
+    # three frames of one fully visible instance: searched with a high score, given its GT
+    # box, searched with a low score. Frames 0 and 2 share their window and net; only the
+    # absent call (sqrt(score x stage 1's confidence), computed here) tells them apart
+    from hmapjax import bop
+
+    est = zoo_estimator
+    sdir, im, _, g = next((s, i, k, g) for s, i, k, g in bop.iter_instances(lmo_tiny, "val", 2, 0.1)
+                          if g.info.visib_fract > 0.95)
+    rgb, box = bop.load_image(sdir, im.im_id), np.asarray(g.info.bbox_obj, np.float64)
+    w, A = est.windows(rgb, im.K, 2, [box])
+    peaks = np.asarray(est.heatmaps(2, w, A, searched=True)[0][0]).max((0, 1))
+    conf = np.maximum(peaks, 0).mean()
+    thr = est.search_config.verified_threshold
+    assert np.sqrt(0.9 * conf) >= thr > np.sqrt(0.01 * conf), conf  # the case is what it says
+    for scores, want in (((0.9, 0.01), [True, True, False]), ((0.01, 0.9), [False, True, True])):
+        r = est.predict_frames([rgb] * 3, im.K, 2, [None, box, None], ["deephmap"],
+                               jax.random.PRNGKey(0),
+                               searched=[(box, scores[0]), None, (box, scores[1])])["deephmap"]
+        assert list(r["valid"]) == want, (scores, r["valid"])
+    off = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
+                                                                     verify=False))
+    r = off.predict_frames([rgb] * 2, im.K, 2, [None, None], ["deephmap"],
+                           jax.random.PRNGKey(0), searched=[(box, 0.5), (box, 0.4)])["deephmap"]
+    assert list(r["valid"]) == [True, False]  # the score alone against 0.46

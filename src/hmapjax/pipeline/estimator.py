@@ -253,7 +253,7 @@ class Estimator:
         for o in obj_ids:
             self._stage1(o)  # KeyError naming the object
         img = _float_image(image)
-        det = [o for o in obj_ids if self.detector is not None and o in self.detector_channels]
+        det = [o for o in obj_ids if self.detects(o)]
         out = search.detector_search(self.detector, img, det, self.detector_channels,
                                      self.search_config) if det else {}
         if self.refiner is not None:
@@ -287,8 +287,11 @@ class Estimator:
         of obj_id's windows from the search's scores (W,) and stage 1's confidence on them
         (W,) (search.window_confidence of their heatmaps; search.presence, verified where
         the detector scored obj_id)."""
-        verified = self.detector is not None and obj_id in self.detector_channels
-        return search.presence(scores, confidence, self.search_config, verified)
+        return search.presence(scores, confidence, self.search_config, self.detects(obj_id))
+
+    def detects(self, obj_id: int) -> bool:
+        """The run's detector searches for obj_id (else stage 1 alone does)."""
+        return self.detector is not None and obj_id in self.detector_channels
 
     def search_presence(self, image, K, obj_id: int):
         """The search's best box in a frame (bbox xywh), its score, its presence score and

@@ -58,7 +58,8 @@ class ObjectResult:
     heatmaps: np.ndarray | None  # (W,128,128,8) kept only for the figures' windows
     A: np.ndarray
     stage1_ms: float  # per window, batched, after compilation
-    search: dict | None = None  # detection mode: boxes, gt_boxes, scores, iou, present, ms
+    search: dict | None = None  # detection mode: boxes, gt_boxes, scores, confidence
+    #   (stage 1's on each window), presence, threshold, present, verified, iou, ms
     poses: dict = field(default_factory=dict)  # method -> {R, t, ok, proj2d_px, add_mm,
     #   adds_mm, selection uv, probs, ms}; ms: per window, batched, after compilation, the
     #   method's grouping (selection + pool) and its scorer: what it costs alone
@@ -199,6 +200,7 @@ def evaluate(run_dir, dataset_dir, split: str = "test", methods=None, max_window
             found = presence >= thr
             res.search = {"boxes": win.boxes, "gt_boxes": win.gt_boxes, "scores": win.scores,
                           "confidence": conf, "presence": presence, "threshold": thr,
+                          "verified": est.search_config.verify and est.detects(obj_id),
                           "present": found, "ms": search_ms,
                           "iou": np.asarray(metrics.box_iou(win.boxes, win.gt_boxes))}
         corners = info[obj_id].corners

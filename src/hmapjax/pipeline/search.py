@@ -59,7 +59,19 @@ class SearchConfig:
     clutter frames and frames of other objects (median 0.25): `python
     experiments/detection.py --split val`, docs/results.md "Detection mode". refine: passes
     of the run's box refiner over each candidate (models/refiner.py; 0: off); one, chosen
-    on val (a second moved the poses by less than a window in 282)."""
+    on val (a second moved the poses by less than a window in 282).
+
+    absent_threshold is the search's own call (`present`). The pipeline's call on a
+    detector's box is `presence` (verify; off: the detector's score against
+    absent_threshold): the geometric mean of the score and stage 1's confidence on the
+    box's window, against verified_threshold. The detector's score alone calls some clutter
+    present and some half-hidden objects absent; the peaks of the run's stage-1 net for the
+    search's windows, on a window the detector and refiner placed, are weak on clutter. On
+    lmo-tiny val (221 instances at least half visible, 150 clutter frames, 60 frames of
+    other objects; `python experiments/detection.py --split val`) the verified call makes
+    half the errors of the score alone. verified_threshold 0.36: the fewest errors there,
+    with the zoo's stage1_search nets; a run whose search windows go through another net
+    should choose its own (docs/results.md "Detection mode")."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
@@ -90,8 +102,8 @@ def present(score: float, config: SearchConfig) -> bool:
 def window_confidence(heatmaps) -> np.ndarray:
     """Stage 1's confidence on each window (W,): the clipped mean (window_score) of its
     merged heatmaps' (W,h,w,8) 8 channel peaks."""
-    h = np.asarray(heatmaps, np.float32)
-    return np.asarray(window_score(h.reshape(h.shape[0], -1, h.shape[-1]).max(1)))
+    peaks = jnp.max(jnp.asarray(heatmaps, jnp.float32), axis=(1, 2))  # on the device
+    return np.asarray(window_score(peaks))
 
 
 def presence(scores, confidence, config: SearchConfig, verified: bool = True):

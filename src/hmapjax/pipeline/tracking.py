@@ -9,8 +9,9 @@ little off, and the error compounds frame after frame), and the pose comes from
 Estimator.predict_frames on it. The search (Estimator.search_window, detection mode)
 re-detects the object, in the same frame, when there is no previous pose, when the
 tracked pose's score (the mean selected-peak confidence) falls below `min_score`, or
-when the box leaves the frame; a frame where the search calls the object absent has no
-pose and the next one searches again. The previous pose places the window only; the
+when the box leaves the frame; a frame where the pipeline calls the object absent
+(Estimator.presence, once stage 1 has seen the search's window) has no pose and the next
+one searches again. The previous pose places the window only; the
 back-end's solvers start from nothing (DLT and RANSAC need no seed).
 """
 
@@ -86,7 +87,7 @@ def track(est, frames, K, obj_id: int, points, config: TrackConfig = TrackConfig
             c = r[config.method]
             if not c["valid"][0] or c["score"][0] < config.min_score:
                 r, searched = None, True
-        if r is None:  # (re-)detect: the search's box; not valid where it calls it absent
+        if r is None:  # (re-)detect: the search's box; not valid where it is called absent
             box, score = est.search_window(image, K, obj_id)
             r = est.predict_frames([image], K, obj_id, [None], methods, key,
                                    searched=[(box, score)])

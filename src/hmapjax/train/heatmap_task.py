@@ -154,7 +154,7 @@ class HeatmapTask:
                 raise ValueError(f"config.heatmap.init_from={self.hc.init_from}: its net is "
                                  f"not this config's (heatmap.model / heatmap.arch differ)")
             self._init = nnx.split(start.model)
-        return nnx.merge(*self._init)
+        return nnx.clone(nnx.merge(*self._init))  # the cache's arrays never donated
 
     # -- device side ----------------------------------------------------------------------
     def batch(self, config, key, step):

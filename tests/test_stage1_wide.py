@@ -1,0 +1,32 @@
+"""experiments/stage1_wide.py's variants: which nets each continues, and the commands that
+rebuild an exported variant from nothing."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+def _module():
+    sys.path.insert(0, str(EXPERIMENTS))
+    spec = importlib.util.spec_from_file_location("_exp_stage1_wide",
+                                                  EXPERIMENTS / "stage1_wide.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_each_variant_continues_its_own_nets_and_its_chain_rebuilds_it():
+    sw = _module()
+    zoo, work = Path("/z"), Path("/w")
+    assert sw.init_dir(zoo, "wide", 3, work) == Path("/z/stage1/obj_000003")
+    assert sw.init_dir(zoo, "wider", 3, work) == Path("/z/stage1/obj_000003")
+    assert sw.init_dir(zoo, "scale", 3, work) == Path("/z/stage1_search/obj_000003")
+    assert sw.init_dir(zoo, "scale2", 3, work) == Path("/w/scale-run/stage1_search/obj_000003")
+    c = sw.COMMAND
+    assert sw._train_command("wide") == f"{c} train"
+    assert sw._train_command("wider") == f"{c} train --variant wider"
+    # scale continues the zoo's wide nets: those are trained and exported first
+    assert sw._train_command("scale2") == (f"{c} train && {c} export && {c} train --variant "
+                                           f"scale && {c} train --variant scale2")
