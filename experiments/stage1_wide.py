@@ -7,9 +7,9 @@ instances in both modes.
     python experiments/stage1_wide.py export [--variant scale2]  # -> zoo/lmo-tiny/stage1_search/
 
 train: experiments/heatmap.py:wide (WIDE_* there: window side 0.83-1.2x the default, centre
-within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of FROM_WIDE: from its
-stage1_search/obj_N, and scored against those nets; the CSV's `zoo` / `wide` columns are
-then those nets and the variant's), on the zoo's lmo-tiny train split
+within +-8% of the side) from zoo/lmo-tiny/stage1/obj_N (a variant of FROM_WIDE: from the
+`wide` variant's nets, WORK/wide-run/stage1_search/obj_N, and scored against them; the CSV's
+`zoo` / `wide` columns are then those nets and the variant's), on the zoo's lmo-tiny train split
 (experiments/zoo.py's data; made when absent), into WORK/wide-run/stage1_search/obj_N
 (heatmap.windows "search"); the run folder gets copies of every zoo stage beside it, so
 it is the zoo run plus the nets for the search's windows.
@@ -45,14 +45,14 @@ VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
 within +-8%, the search's val errors' ~90th percentiles) and the alternatives tried beside
 it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12%) and
-`scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the zoo's `wide` net, FROM_WIDE), a stage
+`scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the `wide` nets, FROM_WIDE), a stage
 1 pushed to read the object's size from its pixels rather than from the window
 (experiments/scale_following.py measures how much its poses follow the window); `scale2`
 (session 19: `scale`'s nets continued 3000 more steps, the same windows, FROM_VARIANT)."""
 FROM_WIDE = ("scale", "scale2")
-"""Variants scored against the zoo's stage1_search/ (`wide`) nets; those not in
-FROM_VARIANT continue them, the others continue its stage1/ (`fast`) nets (init_dir). Once a
-variant is exported there, the zoo's stage1_search/ nets are that variant's."""
+"""Variants scored against the `wide` variant's nets (WORK/wide-run, whatever the zoo's
+stage1_search/ holds since: the nets of an exported variant); those not in FROM_VARIANT
+continue them; the other variants continue the zoo's stage1/ (`fast`) nets (init_dir)."""
 FROM_VARIANT = {"scale2": "scale"}
 """Variants that continue another variant's nets (WORK/<it>-run, trained first)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
@@ -74,11 +74,13 @@ def search_dir(run: Path, obj: int) -> Path:
 
 
 def init_dir(zoo_run: Path, variant: str, obj: int, work: Path = WORK) -> Path:
-    """The net the variant's net of obj continues: another variant's (FROM_VARIANT), or
-    the zoo's (FROM_WIDE: its stage1_search/ net, else its stage1/ one)."""
+    """The net the variant's net of obj continues: another variant's (FROM_VARIANT; FROM_WIDE:
+    `wide`'s), else the zoo's stage1/ one."""
     if variant in FROM_VARIANT:
         return search_dir(run_dir(work, FROM_VARIANT[variant]), obj)
-    return (search_dir if variant in FROM_WIDE else stage1_dir)(zoo_run, obj)
+    if variant in FROM_WIDE:
+        return search_dir(run_dir(work, "wide"), obj)
+    return stage1_dir(zoo_run, obj)
 
 
 def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
@@ -107,11 +109,10 @@ def _train_command(variant: str) -> str:
     while v in FROM_VARIANT:
         v = FROM_VARIANT[v]
         chain.append(v)
-    steps = [f"{COMMAND} train" + ("" if c == "wide" else f" --variant {c}")
-             for c in reversed(chain)]
-    if v in FROM_WIDE:  # it continues the zoo's wide nets: trained and exported first
-        steps = [f"{COMMAND} train", f"{COMMAND} export"] + steps
-    return " && ".join(steps)
+    if v in FROM_WIDE:  # it continues the wide nets
+        chain.append("wide")
+    return " && ".join(f"{COMMAND} train" + ("" if c == "wide" else f" --variant {c}")
+                       for c in reversed(chain))
 
 
 def export(work: Path = WORK, dest: Path = DEFAULT_RUN, variant: str = "wide",
@@ -173,9 +174,10 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
 
     data = dataset("lmo-tiny")
     run = run_dir(work, variant)
-    on_wide = variant in FROM_WIDE  # scored against the zoo's wide nets it continues
-    base_name = "zoo wide" if on_wide else "zoo"
-    base = scores(DEFAULT_RUN, data, split, True) if on_wide else scores(run, data, split, False)
+    on_wide = variant in FROM_WIDE  # scored against the wide nets
+    base_name = "wide" if on_wide else "zoo"
+    base = (scores(run_dir(work, "wide"), data, split, True) if on_wide
+            else scores(run, data, split, False))
     wide = scores(run, data, split, True)
     head = ["windows", "method", "metric", "instances", f"{base_name} stage 1",
             f"{variant} stage 1", f"{variant} - {base_name} [95% CI]"]
@@ -191,7 +193,8 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
                 rows.append({"windows": mode, "method": m, "metric": key, "n": a.size,
                              "zoo": float(a.mean()), "wide": float(b.mean()),
                              "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
-    base_text = ("zoo wide: zoo/lmo-tiny's stage1_search/ nets (experiments/heatmap.py:wide)"
+    base_text = ("wide: the `wide` variant's nets, WORK/wide-run/stage1_search/ "
+                 "(experiments/heatmap.py:wide; the zoo's stage1_search/ until session 19)"
                  if on_wide else "zoo: zoo/lmo-tiny's stage 1 (experiments/heatmap.py:fast)")
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
              f"instance >= 10% visible; the same instances in every row. {base_text} for "

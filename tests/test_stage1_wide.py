@@ -22,11 +22,11 @@ def test_each_variant_continues_its_own_nets_and_its_chain_rebuilds_it():
     zoo, work = Path("/z"), Path("/w")
     assert sw.init_dir(zoo, "wide", 3, work) == Path("/z/stage1/obj_000003")
     assert sw.init_dir(zoo, "wider", 3, work) == Path("/z/stage1/obj_000003")
-    assert sw.init_dir(zoo, "scale", 3, work) == Path("/z/stage1_search/obj_000003")
+    assert sw.init_dir(zoo, "scale", 3, work) == Path("/w/wide-run/stage1_search/obj_000003")
     assert sw.init_dir(zoo, "scale2", 3, work) == Path("/w/scale-run/stage1_search/obj_000003")
     c = sw.COMMAND
     assert sw._train_command("wide") == f"{c} train"
     assert sw._train_command("wider") == f"{c} train --variant wider"
-    # scale continues the zoo's wide nets: those are trained and exported first
-    assert sw._train_command("scale2") == (f"{c} train && {c} export && {c} train --variant "
-                                           f"scale && {c} train --variant scale2")
+    # scale continues the wide nets, scale2 scale's
+    assert sw._train_command("scale2") == (f"{c} train && {c} train --variant scale && "
+                                           f"{c} train --variant scale2")

@@ -69,9 +69,10 @@ class SearchConfig:
     search's windows, on a window the detector and refiner placed, are weak on clutter. On
     lmo-tiny val (221 instances at least half visible, 150 clutter frames, 60 frames of
     other objects; `python experiments/detection.py --split val`) the verified call makes
-    half the errors of the score alone. verified_threshold 0.36: the fewest errors there,
-    with the zoo's stage1_search nets; a run whose search windows go through another net
-    should choose its own (docs/results.md "Detection mode")."""
+    half the errors of the score alone. verified_threshold 0.34: the fewest errors there
+    with the zoo's stage1_search nets (0.36 with the nets they replaced); a run whose
+    search windows go through another net should choose its own (docs/results.md
+    "Detection mode")."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
@@ -82,7 +83,7 @@ class SearchConfig:
     absent_threshold: float = 0.46
     refine: int = 1
     verify: bool = True
-    verified_threshold: float = 0.36
+    verified_threshold: float = 0.34
 
 
 class Detections(NamedTuple):
