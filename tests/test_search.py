@@ -393,6 +393,7 @@ def test_predict_frames_calls_absent_a_searched_frame_its_score_and_stage1_do_no
         assert list(r["valid"]) == want, (scores, r["valid"])
     off = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
                                                                      verify=False))
-    r = off.predict_frames([rgb] * 2, im.K, 2, [None, None], ["deephmap"],
-                           jax.random.PRNGKey(0), searched=[(box, 0.5), (box, 0.4)])["deephmap"]
-    assert list(r["valid"]) == [True, False]  # the score alone against 0.46
+    r = off.predict_frames([rgb] * 3, im.K, 2, [None, box, None], ["deephmap"],
+                           jax.random.PRNGKey(0),  # the same shapes: no new compile
+                           searched=[(box, 0.5), None, (box, 0.4)])["deephmap"]
+    assert list(r["valid"]) == [True, True, False]  # the score alone against 0.46
