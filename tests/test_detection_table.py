@@ -2,23 +2,15 @@
 silhouette box where it agrees with the search's), the absent threshold with the fewest
 errors, and where the search - oracle gap lies."""
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+from experiment_module import load
 
 
 def _module():
-    sys.path.insert(0, str(EXPERIMENTS))
-    spec = importlib.util.spec_from_file_location("_exp_detection",
-                                                  EXPERIMENTS / "detection.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("detection")
 
 
 def test_the_final_box_is_the_poses_silhouette_box_where_it_agrees_with_the_search():

@@ -1,22 +1,13 @@
 """experiments/scale_following.py's statistic: how much a pose's depth follows the window's
 scale, checked against closed forms."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+from experiment_module import load
 
 
 def _module():
-    sys.path.insert(0, str(EXPERIMENTS))
-    spec = importlib.util.spec_from_file_location("_exp_scale_following",
-                                                  EXPERIMENTS / "scale_following.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("scale_following")
 
 
 def test_following_is_the_slope_of_log_depth_ratio_on_log_window_scale():

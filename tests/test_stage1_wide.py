@@ -1,20 +1,13 @@
 """experiments/stage1_wide.py's variants: which nets each continues, and the commands that
 rebuild an exported variant from nothing."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+from experiment_module import load
 
 
 def _module():
-    sys.path.insert(0, str(EXPERIMENTS))
-    spec = importlib.util.spec_from_file_location("_exp_stage1_wide",
-                                                  EXPERIMENTS / "stage1_wide.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("stage1_wide")
 
 
 def test_each_variant_continues_its_own_nets_and_its_chain_rebuilds_it():
