@@ -4,8 +4,11 @@ leading batch shapes between arguments (one model, many poses) is part of the AP
 
 XLA's LLVM backend runs at -O0 here: the suite is bound by compiling hundreds of small
 programs, not by running them (-O0 cut the pipeline test's 206 s to 160 s on one core);
-results stay IEEE float either way (no fast-math at any level), so tolerances hold. Set
-XLA_FLAGS yourself to test the optimised build.
+results stay IEEE float either way (no fast-math at any level), so tolerances hold. The
+CPU's older elemental fusion emitter, not its MLIR fusion emitters, compiles the fusions: the
+end-to-end forward-pass and gradient tests took 22 + 16 s alone with the MLIR emitters, 13 +
+9 s with the elemental one (jax 0.10.2, the 2-core CPU). Set XLA_FLAGS yourself to test the
+optimised build.
 
 One persistent JAX compilation cache per test run (JAX_COMPILATION_CACHE_DIR, set by the
 first process, inherited by the xdist workers and every subprocess a test starts): the
@@ -28,7 +31,8 @@ if "PYTEST_XDIST_WORKER" not in os.environ:
 _FLAGS = os.environ.get(_CALLER, os.environ.get("XLA_FLAGS", ""))
 if "xla_backend_optimization_level" not in _FLAGS:
     os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0 " \
-                              "--xla_llvm_disable_expensive_passes=true".strip()
+                              "--xla_llvm_disable_expensive_passes=true " \
+                              "--xla_cpu_use_fusion_emitters=false".strip()
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:

@@ -1,7 +1,9 @@
 """The procedural backgrounds (synth/backgrounds.py): every dataset's and every training
-crop's pixels, so a change to how they are computed must not change a value. Bitwise
-equality is XLA:CPU's, the suite's platform (a GPU's sin/cos and FMA contraction may
-differ in the last bit)."""
+crop's pixels, so a change to how they are computed must not change a value. The batched
+program against the eager reference: equal to within 2 float32 ulps of 1.0 (the suite's
+fusion emitter, tests/conftest.py, may round a fused op in the last bit, as a GPU's sin/cos
+and FMA contraction may; a changed shape or colour moves pixels by far more). The pinned
+bytes are exact."""
 
 import hashlib
 
@@ -46,7 +48,8 @@ def test_batched_shapes_equal_shapes_painted_one_by_one():
         key = jax.random.PRNGKey(seed)
         got = np.asarray(background(key, h, w))
         assert got.shape == (h, w, 3) and got.dtype == np.float32
-        np.testing.assert_array_equal(got, np.asarray(_painted_one_by_one(key, h, w)))
+        np.testing.assert_allclose(got, np.asarray(_painted_one_by_one(key, h, w)), rtol=0,
+                                   atol=2.5e-7)
         # textured, not flat: neighbouring pixels differ and the colours span the range
         assert np.abs(np.diff(got, axis=1)).mean() > 0.01 and np.ptp(got) > 0.8
 
