@@ -24,7 +24,7 @@ exp(N(0, LOG_ASPECT)) besides their size: recall's IoU sees the box's shorter si
 the window stage 1 sees is the same. (A first version regressed the correction of the
 box's aspect ratio, which its square window does not show: on val the aspect ratios'
 spread stayed the detector's, 0.82 / 1.04 / 1.27x at the 10 / 50 / 90th percentile.)
-`python experiments/refiner_variants.py train --variant sharp|aspect` trains them and
+`python experiments/search_variants.py train --variant sharp|aspect` trains them and
 `... eval` scores them against `fast` on val.
 test: 4 steps of batch 4 for the tests.
 """

@@ -1,25 +1,28 @@
-"""Variants of the search's box refiner beside the zoo's (`fast`, 64 px), on the same
-instances (issue 19: the search's boxes are what its poses and recall lose to the oracle's;
-experiments/window_sensitivity.py: a window 10% too large costs 5-10 points of 2-D 5 px).
+"""Variants of the search's stages beside the zoo's, on the same instances: its box
+refiner (the zoo's `fast`, 64 px) and its detector (issue 19: the search's boxes are what its
+poses and recall lose to the oracle's; experiments/window_sensitivity.py: a window 10% too
+large costs 5-10 points of 2-D 5 px).
 
-    python experiments/refiner_variants.py train --variant aspect  # ~15-45 min, resumable
-    python experiments/refiner_variants.py eval [--variants aspect] [--split val|test]
-    python experiments/refiner_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
+    python experiments/search_variants.py train --variant aspect  # ~15-45 min, resumable
+    python experiments/search_variants.py eval [--variants aspect] [--split val|test]
+    python experiments/search_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
-VARIANTS: `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its 128-wide
-dense layer) and `aspect` (refiner.py:aspect: `fast` that also sets the box's aspect ratio).
+VARIANTS: refiners `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its
+128-wide dense layer) and `aspect` (refiner.py:aspect: `fast` that also sets the box's
+aspect ratio); detector `det3000` (experiments/detector.py:fast trained 3000 steps, twice
+the zoo's 1500: its val recall still rose by 2.3 points from step 1000 to 1500).
 train: the variant on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent)
-into WORK/<variant>-run/refiner; the run folder gets copies of every other zoo stage, so
-it is the zoo run with that refiner.
-eval: detection mode (the zoo's detector, then PASSES passes of each refiner: the zoo's
-and each of `--variants`, default every trained one) on every instance >= 10% visible:
+into WORK/<variant>-run/<stage>; the run folder gets copies of every other zoo stage, so
+it is the zoo run with that one stage replaced.
+eval: detection mode (the run's detector, then PASSES passes of its refiner: the zoo's and
+each of `--variants`, default every trained one) on every instance >= 10% visible:
 recall (IoU >= 0.5 with the GT bbox_obj) on those >= 50% visible (the mean over objects,
 as docs/tables/detection.md), the boxes' centre error, size ratio and aspect ratio, and
 DeepHMap / DeepHMap++ 2-D 5 px and ADD(-S) 0.1 d (absent calls are failures), each row
-against the zoo's refiner at one pass as paired-bootstrap intervals over the same
-instances; the GT boxes (oracle) beside them. Writes
-docs/tables/refiner_<variants>_<split>.{md,csv,png}.
-export: the variant's refiner into zoo/lmo-tiny/refiner (zoo.add_stage: float16, the
+against the zoo's at one pass as paired-bootstrap intervals over the same instances; the
+GT boxes (oracle) beside them. Writes docs/tables/refiner_<variants>_<split>.{md,csv,png}
+(search_<variants>_<split> when a detector variant is among them).
+export: the variant's stage into zoo/lmo-tiny/<stage> (zoo.add_stage: float16, the
 manifest's hashes rewritten).
 """
 
@@ -37,18 +40,21 @@ from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
 METHODS = ("deephmap", "deephmappp")
 LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
 METRICS = {"proj2d_5px": "2-D 5 px", "add_0.1d": "ADD(-S) 0.1 d"}
-OTHER_STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "detector",
-                "models_info.json")
+STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "detector",
+          "refiner", "models_info.json")
+"""A zoo run's stages (and its models_info): a variant's run copies all but its own."""
 PASSES = (1, 2)
 """Refinement passes tried per refiner (SearchConfig.refine)."""
-VARIANTS = {"sharp": ("refiner.py:sharp", []),
-            "sharp128": ("refiner.py:sharp", ["--config.refiner.hidden=128"]),
-            "aspect": ("refiner.py:aspect", [])}
-"""variant: (recipe, overrides). `sharp` (96 px windows, a 64-wide dense layer: ~190 k
-parameters) and beside it `sharp128` (fast's 128-wide dense layer: ~340 k; exported, it
-would take the zoo ~0.1 MB over its 20 MB budget, tests/test_zoo.py); `aspect`: fast's
-net and windows with a fourth output, the aspect ratio (180 k parameters)."""
-COMMAND = "python experiments/refiner_variants.py"
+VARIANTS = {"sharp": ("refiner", "refiner.py:sharp", []),
+            "sharp128": ("refiner", "refiner.py:sharp", ["--config.refiner.hidden=128"]),
+            "aspect": ("refiner", "refiner.py:aspect", []),
+            "det3000": ("detector", "detector.py:fast", ["--config.steps=3000"])}
+"""variant: (stage, recipe, overrides). `sharp` (96 px windows, a 64-wide dense layer:
+~190 k parameters) and beside it `sharp128` (fast's 128-wide dense layer: ~340 k; exported,
+it would take the zoo ~0.1 MB over its 20 MB budget, tests/test_zoo.py); `aspect`: fast's
+net and windows with a fourth output, the aspect ratio (180 k parameters); `det3000`: the
+zoo's detector recipe and net, 3000 steps (its warm-up and cosine over the 3000)."""
+COMMAND = "python experiments/search_variants.py"
 
 
 def run_dir(work: Path, variant: str) -> Path:
@@ -60,26 +66,28 @@ def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=prin
     from demo import _train
 
     data = dataset("lmo-tiny", work)
-    run = copy_stages(zoo_run, run_dir(work, variant), OTHER_STAGES)
-    recipe, extra = VARIANTS[variant]
-    over = [f"--config.refiner.dataset={data}", f"--config.refiner.obj_ids={tuple(OBJ_IDS)}",
+    stage, recipe, extra = VARIANTS[variant]
+    run = copy_stages(zoo_run, run_dir(work, variant), [s for s in STAGES if s != stage])
+    over = [f"--config.{stage}.dataset={data}", f"--config.{stage}.obj_ids={tuple(OBJ_IDS)}",
             *extra]
-    _timed(work / "times", f"{variant}/refiner", _train, recipe, over, run / "refiner", log)
+    _timed(work / "times", f"{variant}/{stage}", _train, recipe, over, run / stage, log)
     return run
 
 
 def export(variant: str, work: Path = WORK, dest: Path = DEFAULT_RUN, log=print) -> Path:
-    """The variant's refiner in the zoo run dest as refiner/ (its entry: this command)."""
+    """The variant's stage in the zoo run dest (its entry: this command)."""
     from zoo import _git_commit, _train_s
 
     from hmapjax import zoo
 
+    stage = VARIANTS[variant][0]
+
     def extra(rel, wd):
         flag = f" --variant {variant}"
-        return {**_train_s(work, f"{variant}/refiner", wd), "commit": _git_commit(),
+        return {**_train_s(work, f"{variant}/{stage}", wd), "commit": _git_commit(),
                 "command": f"{COMMAND} train{flag} && {COMMAND} export{flag}"}
 
-    return zoo.add_stage(dest, run_dir(work, variant) / "refiner", "refiner", extra, log,
+    return zoo.add_stage(dest, run_dir(work, variant) / stage, stage, extra, log,
                          relative_to=REPO)
 
 
@@ -111,9 +119,12 @@ def _recall(s) -> float:
 
 
 def _label(run: Path, name: str) -> str:
-    """'aspect (64 px, aspect)': the variant and its refiner's window (and aspect output)."""
+    """'aspect (64 px, aspect)': the variant and its refiner's window (and aspect output);
+    'det3000 (detector, 3000 steps)' for a detector variant."""
     from hmapjax import runs
 
+    if VARIANTS.get(name, ("refiner",))[0] == "detector":
+        return f"{name} (detector, {runs.read_config(run / 'detector')['steps']} steps)"
     rc = runs.read_config(run / "refiner")["refiner"]
     return f"{name} ({rc['size']} px{', aspect' if rc.get('aspect') else ''})"
 
@@ -130,11 +141,11 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
 
     data = dataset("lmo-tiny")
     info = bop.load_models_info(data / "models" / "models_info.json")
-    trained = [v for v in VARIANTS if (run_dir(work, v) / "refiner").is_dir()]
+    trained = [v for v in VARIANTS if (run_dir(work, v) / VARIANTS[v][0]).is_dir()]
     variants = list(variants or trained)
     if missing := sorted(set(variants) - set(trained)):
         raise SystemExit(f"{[str(run_dir(work, v)) for v in missing]}: not trained "
-                         f"(python experiments/refiner_variants.py train --variant V)")
+                         f"(python experiments/search_variants.py train --variant V)")
     runs = {_label(DEFAULT_RUN, "zoo"): DEFAULT_RUN,
             **{_label(run_dir(work, v), v): run_dir(work, v) for v in variants}}
     res = {}
@@ -182,8 +193,9 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     n = len(res[base]["visib"])
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, {n} "
              "instances >= 10% visible; the same instances in every row. The search: the "
-             "zoo's detector, then the refiner's passes (SearchConfig.refine); every other "
-             "stage is the zoo's (stage1_search/ for the search's windows). In brackets: the "
+             "run's detector (the zoo's but in a detector variant's row), then its refiner's "
+             "passes (SearchConfig.refine); every other stage is the zoo's (stage1_search/ "
+             "for the search's windows). In brackets: the "
              f"row minus `{base}`, points with a 95% paired-bootstrap interval. Boxes: "
              "instances >= 50% visible, against the GT bbox_obj (detection.box_errors)."]
     fig, ax = plt.subplots(figsize=(8, 3.6))
@@ -192,11 +204,13 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         ax.bar(x + (i - 0.5) * 0.4, [100 * r[f"{m}_proj2d_5px"] for r in rows], 0.4,
                label=f"{LABELS[m]} 2-D 5 px")
     ax.set_xticks(x, [r["windows"] for r in rows], fontsize=7, rotation=15)
-    ax.set(ylabel="instances passing (%)", title=f"Box refiners, lmo-tiny {split}")
+    refiners = all(VARIANTS[v][0] == "refiner" for v in variants)
+    what = "Box refiners" if refiners else "The search's stages"
+    ax.set(ylabel="instances passing (%)", title=f"{what}, lmo-tiny {split}")
     ax.legend()
     fig.tight_layout()
-    return write(f"refiner_{'_'.join(variants)}_{split}",
-                 f"Box refiners {', '.join(variants)} beside the zoo's, lmo-tiny {split}",
+    return write(f"{'refiner' if refiners else 'search'}_{'_'.join(variants)}_{split}",
+                 f"{what}: {', '.join(variants)} beside the zoo's, lmo-tiny {split}",
                  f"{COMMAND} eval --variants {' '.join(variants)}"
                  + ("" if split == "val" else f" --split {split}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
