@@ -241,7 +241,11 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
           for mk, (a, b) in pooled.items()}
     hit = np.concatenate([(r.search["iou"] >= 0.5) & r.search["present"]
                           for r in ev["search"].objects.values()])
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0] if k != "obj_id"}
+    def _mean(values):  # nan when no object has the column (other=False: no other frames)
+        v = np.asarray(values, np.float64)
+        return float(np.mean(v[~np.isnan(v)])) if (~np.isnan(v)).any() else float("nan")
+
+    mean = {k: _mean([r[k] for r in rows]) for k in rows[0] if k != "obj_id"}
     rows.append({"obj_id": "mean", **mean})
     head = ["object", "instances", "recall (>= 50% visible)", "recall (all)",
             "recall, final box (>= 50% visible)", "corners in window",

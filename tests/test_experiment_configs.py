@@ -13,7 +13,6 @@ and test_corrnet.py.
 """
 
 import functools
-import importlib.util
 import json
 import re
 import subprocess
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiment_module import load
 from hmapjax.train import load_config, train
 from hmapjax.train.config import to_flat_dict
 from hmapjax.train.tasks import get_task
@@ -37,10 +37,7 @@ eval_cache, ...); a string leaf starting with runs/, ./ or / is taken for a path
 
 
 def _module(name):
-    spec = importlib.util.spec_from_file_location(f"_exp_{name[:-3]}", EXPERIMENTS / name)
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load(name[:-3])
 
 
 def variants(name):

@@ -5,7 +5,6 @@ The numbers of such short runs mean nothing; the files and their consistency do.
 
 import csv
 import dataclasses
-import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from experiment_module import load
 from hmapjax import bop, cli
 from hmapjax.bop.write import write_camera, write_image, write_scene
 from hmapjax.pipeline.backend import METHODS
@@ -23,10 +23,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _demo_module():
-    spec = importlib.util.spec_from_file_location("hmapjax_demo", REPO / "experiments" / "demo.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("demo")
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,11 @@ the tests' own lmo-tiny fixture (tests/conftest.py: the preset with seed 3), wit
 hmapjax.zoo.VERIFY_TOL_PX / VERIFY_REL. The refusal of damaged files is tested on an
 export of the quick demo run (tests/test_pipeline.py)."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from experiment_module import load
 from hmapjax import bop, cli, runs, zoo
 
 REPO = Path(__file__).resolve().parent.parent
@@ -59,12 +58,7 @@ def test_the_zoo_ships_every_stage_of_every_object_in_float16_within_budget(caps
     assert boxes(est.models_info) == boxes(own) and sorted(est.stage1) == m["objects"]
 
 
-def _module(name):
-    spec = importlib.util.spec_from_file_location(f"hmapjax_exp_{name}",
-                                                  REPO / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+_module = load
 
 
 def test_every_shipped_run_matches_its_hashes_and_reproduces_its_verify_windows(lmo_tiny):
@@ -87,7 +81,6 @@ def test_every_shipped_run_matches_its_hashes_and_reproduces_its_verify_windows(
         # and the numbers are the method's, not noise: stage 1 places the corners (the
         # median object's median peak error a few px; chance is ~30 px)
         assert np.median([o["peak_err_px"] for o in got.values()]) < 10.0
-    sys.path.insert(0, str(REPO / "experiments"))
     title = _module("demo").zoo_title(zoo.ROOT / "lmo-tiny", lmo_tiny)
     assert title.startswith("Reference runs (zoo/lmo-tiny: every stage of objects 1, 2, 3, "
                             "4, 5, trained for ")
