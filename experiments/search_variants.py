@@ -4,7 +4,7 @@ poses and recall lose to the oracle's; experiments/window_sensitivity.py: a wind
 large costs 5-10 points of 2-D 5 px).
 
     python experiments/search_variants.py train --variant aspect  # ~15-45 min, resumable
-    python experiments/search_variants.py eval [--variants aspect] [--split val|test]
+    python experiments/search_variants.py eval [--variants aspect] [--split val|test] [--passes 1]
     python experiments/search_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
 VARIANTS: refiners `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its
@@ -130,8 +130,9 @@ def _label(run: Path, name: str) -> str:
 
 
 def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = OUT,
-             log=print) -> Path:
-    """The table of the module docstring for `variants` (default: every trained one)."""
+             log=print, passes=PASSES) -> Path:
+    """The table of the module docstring for `variants` (default: every trained one), each
+    run's refiner at each of `passes`."""
     import matplotlib.pyplot as plt
     from detection import box_errors
 
@@ -153,7 +154,7 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         est = Estimator.from_run(run, models_info=info)
         if name.startswith("zoo"):
             res["GT boxes (oracle)"] = scores(est, run, data, split, "oracle")
-        for k in PASSES:
+        for k in passes:
             est = dataclasses.replace(est, search_config=dataclasses.replace(
                 est.search_config, refine=k))
             res[f"{name}, {k} pass{'es' if k > 1 else ''}"] = scores(est, run, data, split,
@@ -212,7 +213,9 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     return write(f"{'refiner' if refiners else 'search'}_{'_'.join(variants)}_{split}",
                  f"{what}: {', '.join(variants)} beside the zoo's, lmo-tiny {split}",
                  f"{COMMAND} eval --variants {' '.join(variants)}"
-                 + ("" if split == "val" else f" --split {split}"),
+                 + ("" if split == "val" else f" --split {split}")
+                 + ("" if tuple(passes) == PASSES else
+                    f" --passes {' '.join(map(str, passes))}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 
@@ -223,6 +226,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", choices=tuple(VARIANTS), help="train / export: which")
     ap.add_argument("--variants", nargs="+", choices=tuple(VARIANTS),
                     help="eval: the variants beside the zoo's (default: every trained one)")
+    ap.add_argument("--passes", nargs="+", type=int, default=list(PASSES),
+                    help="eval: the refiner's passes in each run's rows")
     args = ap.parse_args(argv)
     made = {"train": train, "export": export}
     if args.cmd in made:
@@ -230,7 +235,7 @@ def main(argv=None) -> int:
             ap.error(f"{args.cmd} needs --variant ({', '.join(VARIANTS)})")
         print(f"wrote {made[args.cmd](args.variant)}")
     else:
-        evaluate(args.split, args.variants)
+        evaluate(args.split, args.variants, passes=tuple(args.passes))
     return 0
 
 if __name__ == "__main__":
