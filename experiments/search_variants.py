@@ -172,8 +172,14 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
             half = s["visib"] >= 0.5
             be = box_errors(s["boxes"][half], s["gt_boxes"][half])
             row["recall_visib50"] = _recall(s)
-            cells += [f"{100 * row['recall_visib50']:.1f}%"] + [
-                "/".join(f"{x:.2f}" for x in v) for v in be.values()]
+            cell = f"{100 * row['recall_visib50']:.1f}%"
+            if name != base:  # the found instances, pooled, against the base row's
+                b = res[base]
+                ci = paired_bootstrap(b["iou"][b["visib"] >= 0.5] >= 0.5, s["iou"][half] >= 0.5)
+                row["recall_visib50_diff"], row["recall_visib50_lo"], \
+                    row["recall_visib50_hi"] = ci["diff"], ci["lo"], ci["hi"]
+                cell += f" ({ci_text(ci)})"
+            cells += [cell] + ["/".join(f"{x:.2f}" for x in v) for v in be.values()]
         else:
             cells += ["", "", "", ""]
         for m in METHODS:
@@ -197,7 +203,8 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
              "run's detector (the zoo's but in a detector variant's row), then its refiner's "
              "passes (SearchConfig.refine); every other stage is the zoo's (stage1_search/ "
              "for the search's windows). In brackets: the "
-             f"row minus `{base}`, points with a 95% paired-bootstrap interval. Boxes: "
+             f"row minus `{base}`, points with a 95% paired-bootstrap interval (recall: of "
+             "the instances >= 50% visible, pooled over objects). Boxes: "
              "instances >= 50% visible, against the GT bbox_obj (detection.box_errors)."]
     fig, ax = plt.subplots(figsize=(8, 3.6))
     x = np.arange(len(rows))
