@@ -3,6 +3,8 @@ heatmaps of a known pose must give that pose back through every grouping and bas
 scorer (the one RANSAC baseline too, in either pixel frame), and a degenerate window an
 invalid flag, not NaN."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,6 +190,15 @@ def test_a_pose_outside_its_window_or_behind_the_camera_is_not_valid(windows):
         "20x farther": False, "nan": False}
     assert np.asarray(be.plausible_pose(w["R"], w["t"], w["A"], w["K"],
                                         np.broadcast_to(w["corners"], (3, 8, 3)), S)).all()
+    # RANSAC's float64 poses, one beyond float32's range (a degenerate fit): not plausible,
+    # and no overflow warning on the way (make demo printed two)
+    t = np.stack([w["t"][0], np.array([0.0, 0.0, 1e40])]).astype(np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ok = be._plausible(np.broadcast_to(R, (2, 3, 3)).astype(np.float64), t,
+                           np.broadcast_to(A, (2, 3, 3)), np.broadcast_to(Kw, (2, 3, 3)),
+                           np.broadcast_to(w["corners"], (2, 8, 3)), S)
+    assert np.asarray(ok).tolist() == [True, False]
 
 
 def test_corrnet_scoring_in_the_image_frame_with_true_labels_gives_the_pose(windows):

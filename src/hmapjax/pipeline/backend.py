@@ -350,7 +350,14 @@ def run_backend(key, heatmaps, A, K, corners, method: str, **kwargs) -> dict:
     return run_methods(key, heatmaps, A, K, corners, [method], **kwargs)[method]
 
 
-_plausible = jax.jit(plausible_pose, static_argnums=5)
+_plausible_jit = jax.jit(plausible_pose, static_argnums=5)
+
+
+def _plausible(R, t, A, K, corners, size: int):
+    """plausible_pose, jitted, of host poses (RANSAC's float64): one beyond float32's range
+    becomes inf at the cast, so not plausible, without numpy's overflow warning."""
+    with np.errstate(over="ignore"):
+        return _plausible_jit(R, t, A, K, corners, size)
 
 CHUNK = 16
 """Windows per back-end call in run_methods_chunked, the last call padded: every split of
