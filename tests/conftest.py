@@ -7,8 +7,9 @@ programs, not by running them (-O0 cut the pipeline test's 206 s to 160 s on one
 results stay IEEE float either way (no fast-math at any level), so tolerances hold. The
 CPU's older elemental fusion emitter, not its MLIR fusion emitters, compiles the fusions: the
 end-to-end forward-pass and gradient tests took 22 + 16 s alone with the MLIR emitters, 13 +
-9 s with the elemental one (jax 0.10.2, the 2-core CPU). Set XLA_FLAGS yourself to test the
-optimised build.
+9 s with the elemental one (jax 0.10.2, the 2-core CPU; XLA aborts on a flag it does not
+know, so a jax upgrade past pyproject's range re-checks this one). Set XLA_FLAGS yourself to
+test the optimised build.
 
 One persistent JAX compilation cache per test run (JAX_COMPILATION_CACHE_DIR, set by the
 first process, inherited by the xdist workers and every subprocess a test starts): the
