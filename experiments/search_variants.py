@@ -62,7 +62,7 @@ def run_dir(work: Path, variant: str) -> Path:
 
 
 def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
-    """WORK/<variant>-run: the zoo's other stages (copied) and refiner/, the variant."""
+    """WORK/<variant>-run: the zoo's other stages (copied) and <stage>/, the variant's."""
     from demo import _train
 
     data = dataset("lmo-tiny", work)
@@ -116,6 +116,11 @@ def _recall(s) -> float:
     half = s["visib"] >= 0.5
     return float(np.mean([np.mean(s["iou"][half & (s["obj"] == o)] >= 0.5)
                           for o in np.unique(s["obj"][half])]))
+
+
+def _found(s) -> np.ndarray:
+    """(N,) bool: each instance >= 50% visible found (IoU >= 0.5), objects pooled."""
+    return s["iou"][s["visib"] >= 0.5] >= 0.5
 
 
 def _label(run: Path, name: str) -> str:
@@ -174,8 +179,7 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
             row["recall_visib50"] = _recall(s)
             cell = f"{100 * row['recall_visib50']:.1f}%"
             if name != base:  # the found instances, pooled, against the base row's
-                b = res[base]
-                ci = paired_bootstrap(b["iou"][b["visib"] >= 0.5] >= 0.5, s["iou"][half] >= 0.5)
+                ci = paired_bootstrap(_found(res[base]), _found(s))
                 row["recall_visib50_diff"], row["recall_visib50_lo"], \
                     row["recall_visib50_hi"] = ci["diff"], ci["lo"], ci["hi"]
                 cell += f" ({ci_text(ci)})"

@@ -18,21 +18,24 @@ def _zoo(root):
     return sv
 
 
-def _fake_train(monkeypatch, calls):
+def _trained(tmp_path, monkeypatch, variant):
+    """(run, [(spec, overrides, workdir)]): search_variants.train(variant) on a fake zoo run,
+    its training recorded, not run."""
+    zoo, work = tmp_path / "zoo", tmp_path / "work"
+    sv = _zoo(zoo)
     import demo  # experiments/demo.py, on sys.path once load() has run
 
+    calls = []
     monkeypatch.setattr(demo, "_train", lambda spec, over, wd, log: calls.append((spec, over, wd)))
+    monkeypatch.setattr(sv, "dataset", lambda name, w: tmp_path / "data")
+    run = sv.train(variant, work=work, zoo_run=zoo, log=lambda *a: None)
+    assert run == work / f"{variant}-run"
+    return sv, run, calls
 
 
 def test_a_detector_variant_trains_the_detector_and_copies_every_other_stage(tmp_path,
                                                                            monkeypatch):
-    zoo, work = tmp_path / "zoo", tmp_path / "work"
-    sv = _zoo(zoo)
-    calls = []
-    _fake_train(monkeypatch, calls)
-    monkeypatch.setattr(sv, "dataset", lambda name, w: tmp_path / "data")
-    run = sv.train("det3000", work=work, zoo_run=zoo, log=lambda *a: None)
-    assert run == work / "det3000-run"
+    sv, run, calls = _trained(tmp_path, monkeypatch, "det3000")
     copied = {p.name for p in run.iterdir()}
     assert copied == set(sv.STAGES) - {"detector"}
     assert (run / "refiner" / "obj_000001" / "marker").read_text() == "refiner"
@@ -47,12 +50,7 @@ def test_a_detector_variant_trains_the_detector_and_copies_every_other_stage(tmp
 
 
 def test_a_refiner_variant_keeps_the_zoos_detector(tmp_path, monkeypatch):
-    zoo, work = tmp_path / "zoo", tmp_path / "work"
-    sv = _zoo(zoo)
-    calls = []
-    _fake_train(monkeypatch, calls)
-    monkeypatch.setattr(sv, "dataset", lambda name, w: tmp_path / "data")
-    run = sv.train("sharp128", work=work, zoo_run=zoo, log=lambda *a: None)
+    sv, run, calls = _trained(tmp_path, monkeypatch, "sharp128")
     assert {p.name for p in run.iterdir()} == set(sv.STAGES) - {"refiner"}
     assert (run / "detector" / "obj_000001" / "marker").read_text() == "detector"
     ((spec, over, wd),) = calls
