@@ -41,18 +41,28 @@ ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refi
 VARIANTS = {"wide": [], "wider": ["--config.heatmap.scale_jitter=(1.2, 1.95)",
                                   "--config.heatmap.shift_jitter=0.12"],
             "scale": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"],
-            "scale2": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"]}
+            "scale2": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=3000"],
+            "scale3": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=1500"],
+            "pbr": ["--config.heatmap.scale_jitter=(1.05, 2.1)", "--config.steps=1500",
+                    "--config.heatmap.cut_splits=('train', 'train_pbr')"]}
 """The recipe `wide` (experiments/heatmap.py: windows 0.83-1.2x the default side, centres
 within +-8%, the search's val errors' ~90th percentiles) and the alternatives tried beside
 it on val, in WORK/<variant>-run; `--variant` picks one: `wider` (0.8-1.3x, +-12%) and
 `scale` (session 18: 0.7-1.4x, +-8%, 3000 steps from the `wide` nets, FROM_WIDE), a stage
 1 pushed to read the object's size from its pixels rather than from the window
 (experiments/scale_following.py measures how much its poses follow the window); `scale2`
-(session 19: `scale`'s nets continued 3000 more steps, the same windows, FROM_VARIANT)."""
+(session 19: `scale`'s nets continued 3000 more steps, the same windows, FROM_VARIANT);
+`pbr` (session 21): the zoo's stage1_search/ nets (scale2's) continued 1500 steps on the
+same windows, their real crops cut from the train split and train_pbr's synthetic scenes
+(200 instances an object, occluded by the other objects, against the train split's 10),
+and beside it `scale3`, the same 1500 steps on the train split alone (what the steps alone
+give): FROM_SEARCH."""
 FROM_WIDE = ("scale", "scale2")
 """Variants scored against the `wide` variant's nets (WORK/wide-run, whatever the zoo's
 stage1_search/ holds since: the nets of an exported variant); those not in FROM_VARIANT
 continue them; the other variants continue the zoo's stage1/ (`fast`) nets (init_dir)."""
+FROM_SEARCH = ("scale3", "pbr")
+"""Variants that continue the zoo's stage1_search/ nets and are scored against them."""
 FROM_VARIANT = {"scale2": "scale"}
 """Variants that continue another variant's nets (WORK/<it>-run, trained first)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
@@ -60,7 +70,13 @@ JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it"
           "scale": "windows 0.7-1.4x the default side, centre within +-8% of it, "
                    "3000 steps from the zoo's wide net",
           "scale2": "windows 0.7-1.4x the default side, centre within +-8% of it, "
-                    "6000 steps from the zoo's wide net (scale's nets, 3000 more)"}
+                    "6000 steps from the zoo's wide net (scale's nets, 3000 more)",
+          "scale3": "windows 0.7-1.4x the default side, centre within +-8% of it, "
+                    "1500 steps from the zoo's stage1_search net (scale2's), the train split's "
+                    "crops",
+          "pbr": "windows 0.7-1.4x the default side, centre within +-8% of it, 1500 steps "
+                 "from the zoo's stage1_search net (scale2's), crops cut from the train and "
+                 "train_pbr splits"}
 COMMAND = "python experiments/stage1_wide.py"
 
 
@@ -76,6 +92,8 @@ def search_dir(run: Path, obj: int) -> Path:
 def init_dir(zoo_run: Path, variant: str, obj: int, work: Path = WORK) -> Path:
     """The net the variant's net of obj continues: another variant's (FROM_VARIANT; FROM_WIDE:
     `wide`'s), else the zoo's stage1/ one."""
+    if variant in FROM_SEARCH:
+        return search_dir(zoo_run, obj)
     if variant in FROM_VARIANT:
         return search_dir(run_dir(work, FROM_VARIANT[variant]), obj)
     if variant in FROM_WIDE:
@@ -175,8 +193,10 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
     data = dataset("lmo-tiny")
     run = run_dir(work, variant)
     on_wide = variant in FROM_WIDE  # scored against the wide nets
-    base_name = "wide" if on_wide else "zoo"
+    on_search = variant in FROM_SEARCH  # against the zoo's stage1_search nets
+    base_name = "wide" if on_wide else "search" if on_search else "zoo"
     base = (scores(run_dir(work, "wide"), data, split, True) if on_wide
+            else scores(DEFAULT_RUN, data, split, True) if on_search
             else scores(run, data, split, False))
     wide = scores(run, data, split, True)
     head = ["windows", "method", "metric", "instances", f"{base_name} stage 1",
@@ -195,7 +215,8 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
                              "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
     base_text = ("wide: the `wide` variant's nets, WORK/wide-run/stage1_search/ "
                  "(experiments/heatmap.py:wide; the zoo's stage1_search/ until session 19)"
-                 if on_wide else "zoo: zoo/lmo-tiny's stage 1 (experiments/heatmap.py:fast)")
+                 if on_wide else "search: zoo/lmo-tiny's stage1_search/ nets (scale2's)"
+                 if on_search else "zoo: zoo/lmo-tiny's stage 1 (experiments/heatmap.py:fast)")
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
              f"instance >= 10% visible; the same instances in every row. {base_text} for "
              f"every window; {variant}: experiments/heatmap.py:wide ({JITTER[variant]}) for "

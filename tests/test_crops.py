@@ -5,6 +5,8 @@ same picture), cv2.projectPoints + the window map for the corner targets, and
 cv2.warpAffine of the frame and its mask for the cut crops.
 """
 
+import dataclasses
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -139,8 +141,32 @@ def test_crop_pool_round_trips_and_bad_pools_name_the_file(lmo_tiny, tmp_path):
         load_pool(tmp_path / "bad.npz")
 
 
+def test_crop_pool_cuts_from_every_split_it_is_given(lmo_tiny):
+    """splits=("train", "test"): the cut crops are stage1_batch's of both splits' frames
+    concatenated in that order (the reference built here from each split's own read), not
+    the train split's alone; a split without the object names itself."""
+    from hmapjax.data.crop_pool import build_crop_pool
+
+    cfg = dataclasses.replace(CFG, synthetic_fraction=0.0)
+    pool = build_crop_pool(lmo_tiny, OBJ, 6, cfg, seed=5, chunk=6, progress=False,
+                           splits=("train", "test"))
+    model = bop.load_models(lmo_tiny / "models")[OBJ]
+    mesh = prepare_mesh(model.vertices, model.faces, model.colors)
+    parts = [load_object_frames(lmo_tiny, OBJ, s, max_frames=200) for s in ("train", "test")]
+    n = [int(p["rgb"].shape[0]) for p in parts]
+    assert n[0] >= 1 and n[1] >= 1
+    frames = {k: jnp.asarray(np.concatenate([np.asarray(p[k]) for p in parts])) for k in parts[0]}
+    ref = stage1_batch(jax.random.fold_in(jax.random.PRNGKey(5), 0), 6, mesh, model, frames, cfg)
+    np.testing.assert_allclose(pool["images"] / 255.0, ref["image"], atol=0.5 / 255 + 1e-6)
+    np.testing.assert_allclose(pool["uv"], ref["uv"], atol=1e-4)
+    train = build_crop_pool(lmo_tiny, OBJ, 6, cfg, seed=5, chunk=6, progress=False)
+    assert not np.array_equal(train["images"], pool["images"])
+    with pytest.raises(bop.BOPFormatError, match=r"real crops cut from the nosuch split"):
+        build_crop_pool(lmo_tiny, OBJ, 6, CFG, chunk=6, progress=False,
+                        splits=("train", "nosuch"))
+
+
 def test_crop_pool_never_changes_the_mix_behind_the_configs_back(lmo_tiny, tmp_path):
-    import dataclasses
     import shutil
 
     from hmapjax.data.crop_pool import build_crop_pool

@@ -181,6 +181,9 @@ def test_wide_crops_and_init_from_a_trained_run(lmo_tiny, tmp_path):
     source = Hourglass(HeatmapTask(c).net, rngs=nnx.Rngs(7))
     runs.export_model(source, 6, json.loads(c.to_json()), src, dtype="float32")
     assert pool_file(c.heatmap, 64).endswith("_seed0_canon.npz")  # the defaults' old name
+    c.heatmap.cut_splits = ("train", "train_pbr")  # another pool: its own file
+    assert pool_file(c.heatmap, 64).endswith("_seed0_canon_cut-train+train_pbr.npz")
+    c.heatmap.cut_splits = ("train",)
     c.heatmap.dataset, c.heatmap.synth_preset, c.heatmap.obj_id = str(lmo_tiny), "", 3
     c.heatmap.synthetic_fraction = 0.0
     c.heatmap.scale_jitter, c.heatmap.shift_jitter = (1.2, 1.95), 0.12

@@ -13,6 +13,7 @@ import io
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -25,25 +26,33 @@ KEYS = ("images", "mask", "uv", "synthetic")
 
 
 def build_crop_pool(dataset_dir, obj_id: int, n: int, cfg: CropConfig, seed: int = 0,
-                    chunk: int = 64, max_frames: int = 200, progress: bool = True) -> dict:
+                    chunk: int = 64, max_frames: int = 200, progress: bool = True,
+                    splits=("train",)) -> dict:
     """n crops of obj_id: images (n,S,S,3) uint8, mask (n,S,S) bool, uv (n,8,2) float32
     window px of the box corners, synthetic (n,) bool. The cut crops come from the
-    dataset's train split (at most max_frames instances). The mix is never changed behind
-    the config's back: with cfg.synthetic_fraction < 1, a train split that is absent,
-    unreadable or without the object raises BOPFormatError saying so (set the fraction to
-    1.0 to train on rendered crops alone); with 1.0 no frame is read."""
+    dataset's `splits` (at most max_frames instances of each; a crop's frame drawn
+    uniformly from all of them). The mix is never changed behind the config's back: with
+    cfg.synthetic_fraction < 1, a split that is absent, unreadable or without the object
+    raises BOPFormatError saying so (set the fraction to 1.0 to train on rendered crops
+    alone); with 1.0 no frame is read."""
     root = Path(dataset_dir)
     model = bop.load_models(root / "models", [obj_id])[obj_id]
     frames = None
     if cfg.synthetic_fraction < 1.0:
-        try:
-            frames = load_object_frames(root, obj_id, "train", max_frames=max_frames)
-        except bop.BOPFormatError as e:
-            raise bop.BOPFormatError(
-                f"the crop pool of object {obj_id} needs real crops cut from the train split "
-                f"of {root} (synthetic_fraction {cfg.synthetic_fraction:g}), which failed: "
-                f"{e}. Fix the split, or set config.heatmap.synthetic_fraction=1.0 to train "
-                f"on rendered crops alone") from e
+        if not splits:
+            raise ValueError(f"build_crop_pool: no split to cut the real crops of object "
+                             f"{obj_id} from (synthetic_fraction {cfg.synthetic_fraction:g})")
+        parts = []
+        for split in splits:
+            try:
+                parts.append(load_object_frames(root, obj_id, split, max_frames=max_frames))
+            except bop.BOPFormatError as e:
+                raise bop.BOPFormatError(
+                    f"the crop pool of object {obj_id} needs real crops cut from the {split} "
+                    f"split of {root} (synthetic_fraction {cfg.synthetic_fraction:g}), which "
+                    f"failed: {e}. Fix the split, or set config.heatmap.synthetic_fraction=1.0 "
+                    f"to train on rendered crops alone") from e
+        frames = {k: jnp.concatenate([p[k] for p in parts]) for k in parts[0]}
     mesh = prepare_mesh(model.vertices, model.faces, model.colors)
     chunk = min(chunk, n)
     parts = []

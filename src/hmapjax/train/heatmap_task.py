@@ -49,7 +49,9 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
     synth_preset / synth_frames (0: the preset's) / synth_seed when missing;
     synth_preset "" = must exist);
     obj_id: the object (stage 1 is object-specific, sec. 3.4); pool_size / pool_seed /
-    synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper); max_inplane:
+    synthetic_fraction: the crop pool (rendered : cut = 1:1 as the paper); cut_splits: the
+    splits the cut crops come from (the paper's real training images: `train`; BOP's
+    synthetic scenes of every object, `train_pbr`, may join them); max_inplane:
     the rendered crops' in-plane rotation range (deg, data.crops.CropConfig);
     scale_jitter / shift_jitter: the crops' window side relative to the tight square box and
     their centre shift as a fraction of the side (CropConfig: a detector's box error);
@@ -80,7 +82,7 @@ def heatmap_defaults() -> ml_collections.ConfigDict:
         model="tiny", arch=ml_collections.ConfigDict(), dataset="runs/data/lm-tiny-30",
         synth_preset="lm-tiny", synth_frames=30,
         synth_seed=0, obj_id=2, pool_size=2048, pool_seed=0, synthetic_fraction=0.5,
-        max_inplane=180.0, canonical_symmetry=True,
+        cut_splits=("train",), max_inplane=180.0, canonical_symmetry=True,
         scale_jitter=CropConfig.scale_jitter, shift_jitter=CropConfig.shift_jitter,
         windows="oracle", init_from="",
         patches_per_window=8, sigma_at_128=SIGMA_PX, min_object_fraction=0.25, augment="default",
@@ -129,7 +131,7 @@ class HeatmapTask:
                              scale_jitter=tuple(float(v) for v in hc.scale_jitter),
                              shift_jitter=float(hc.shift_jitter))
             pool = build_crop_pool(root, hc.obj_id, hc.pool_size, cfg, seed=hc.pool_seed,
-                                   progress=config.progress)
+                                   progress=config.progress, splits=_cut_splits(hc))
             save_pool(path, pool)
         self.pool = {k: jnp.asarray(v) for k, v in pool.items() if k != "synthetic"}
         self.model_info = bop.load_models(root / "models", [hc.obj_id])[hc.obj_id]
@@ -241,7 +243,19 @@ def pool_file(hc, size: int) -> str:
     """The crop pool's cache file name: every setting the pool depends on."""
     return (f"crop_pool_obj{hc.obj_id}_{size}px_{hc.pool_size}_syn{hc.synthetic_fraction:g}"
             f"_roll{hc.max_inplane:g}_seed{hc.pool_seed}"
-            f"{'_canon' if hc.canonical_symmetry else '_raw'}{_jitter_tag(hc)}.npz")
+            f"{'_canon' if hc.canonical_symmetry else '_raw'}{_jitter_tag(hc)}"
+            f"{_splits_tag(hc)}.npz")
+
+
+def _cut_splits(hc) -> tuple[str, ...]:
+    return tuple(str(s) for s in hc.get("cut_splits", ("train",)))
+
+
+def _splits_tag(hc) -> str:
+    """The pool name's cut-splits part: empty for the train split alone (the names of the
+    pools built before the key existed)."""
+    splits = _cut_splits(hc)
+    return "" if splits == ("train",) else "_cut-" + "+".join(splits)
 
 
 def _jitter_tag(hc) -> str:
