@@ -95,6 +95,15 @@ def final_box_iou(r, model, method: str = "deephmap") -> np.ndarray:
     return np.asarray(metrics.box_iou(boxes, np.asarray(s["gt_boxes"], np.float32)))
 
 
+def recalls(iou, present, visib, min_visib: float = 0.5) -> tuple[float, float]:
+    """(the box's recall, the recall at the absent call) over the instances at least
+    min_visib visible: the share whose search box has IoU >= 0.5 with the GT box, and of
+    those the share also called present (a box called absent is not a detection)."""
+    keep = np.asarray(visib) >= min_visib
+    hit = np.asarray(iou)[keep] >= 0.5
+    return float(np.mean(hit)), float(np.mean(hit & np.asarray(present, bool)[keep]))
+
+
 def frame_times(est, root: Path, obj_id: int, split: str, frames: int = TIME_FRAMES) -> dict:
     """Median ms of Estimator.predict (DeepHMap and DeepHMap++) per frame without boxes
     (search + pose), with the GT box (oracle), and of the search alone."""
@@ -215,8 +224,9 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         present_scores += list(zip(s["scores"][half], s["presence"][half], strict=True))
         final = final_box_iou(r, ev["search"].models[o])
         times = frame_times(est, data, o, split, time_frames)
+        box_recall, called_recall = recalls(s["iou"], s["present"], r.visib)
         row = {"obj_id": o, "instances": len(s["iou"]),
-               "recall_visib50": float(np.mean(s["iou"][half] >= 0.5)),
+               "recall_visib50": box_recall, "recall_called_visib50": called_recall,
                "instances_visib50": int(half.sum()),
                "recall": float(np.mean(s["iou"] >= 0.5)),
                "recall_final_visib50": float(np.mean(final[half] >= 0.5)),
@@ -247,7 +257,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
 
     mean = {k: _mean([r[k] for r in rows]) for k in rows[0] if k != "obj_id"}
     rows.append({"obj_id": "mean", **mean})
-    head = ["object", "instances", "recall (>= 50% visible)", "recall (all)",
+    head = ["object", "instances", "recall (>= 50% visible)",
+            "recall, called present (>= 50% visible)", "recall (all)",
             "recall, final box (>= 50% visible)", "corners in window",
             "false positives: clutter frames",
             "false positives: frames of other objects", "search ms",
@@ -257,7 +268,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [str(r["obj_id"]), f"{r['instances']:.0f}",
-                 f"{100 * r['recall_visib50']:.1f}%", f"{100 * r['recall']:.1f}%",
+                 f"{100 * r['recall_visib50']:.1f}%",
+                 f"{100 * r['recall_called_visib50']:.1f}%", f"{100 * r['recall']:.1f}%",
                  f"{100 * r['recall_final_visib50']:.1f}%",
                  f"{100 * r['corners_in_window']:.1f}%",
                  _fp(r, "clutter"), _fp(r, "others"),
@@ -278,6 +290,8 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     notes = [
         f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
         f"{_searcher(est)} (pipeline/search.py); the absent call: {_absent_call(*verified, vthr)}. "
+        "Recall: the search's box has IoU >= 0.5 with the GT box; called present: and the "
+        "absent call says present (the operating point the false positives are counted at). "
         "Poses: the same instances in both modes; an instance called absent is a failure. "
         "Final box: the silhouette box of DeepHMap's pose where it overlaps the search's "
         "box by IoU >= 0.5, else the search's box (final_box_iou).",

@@ -55,3 +55,13 @@ def test_the_gap_is_split_between_the_found_instances_and_the_others():
     assert det._gap_split(oracle, search, hit) == (
         "-25.0 on the 2 found (present, IoU >= 0.5; oracle 100.0%), -25.0 on the 2 others "
         "(oracle 50.0%)")
+
+
+def test_the_recall_at_the_absent_call_drops_the_boxes_called_absent():
+    det = _module()
+    iou = np.array([0.9, 0.6, 0.4, 0.8, 0.7])
+    present = np.array([True, False, True, True, True])
+    visib = np.array([1.0, 0.7, 0.9, 0.3, 0.5])  # the fourth under half visible: not counted
+    # of the 4 at least half visible: 3 boxes with IoU >= 0.5 (0.9, 0.6, 0.7), 2 of them
+    # called present
+    assert det.recalls(iou, present, visib) == (0.75, 0.5)
