@@ -62,7 +62,8 @@ FROM_WIDE = ("scale", "scale2")
 stage1_search/ holds since: the nets of an exported variant); those not in FROM_VARIANT
 continue them; the other variants continue the zoo's stage1/ (`fast`) nets (init_dir)."""
 FROM_SEARCH = ("scale3", "pbr")
-"""Variants that continue the zoo's stage1_search/ nets and are scored against them."""
+"""Variants that continue the zoo's stage1_search/ nets while those are scale2's (exported:
+`export --variant scale2` first) and are scored against scale2's (WORK/scale2-run)."""
 FROM_VARIANT = {"scale2": "scale"}
 """Variants that continue another variant's nets (WORK/<it>-run, trained first)."""
 JITTER = {"wide": "windows 0.83-1.2x the default side, centre within +-8% of it",
@@ -123,6 +124,9 @@ def train(work: Path = WORK, zoo_run: Path = DEFAULT_RUN, variant: str = "wide",
 
 def _train_command(variant: str) -> str:
     """The commands that train the variant's nets, the ones it continues first."""
+    if variant in FROM_SEARCH:  # from the zoo's stage1_search/ once scale2's is exported
+        return (f"{_train_command('scale2')} && {COMMAND} export --variant scale2 && "
+                f"{COMMAND} train --variant {variant}")
     chain, v = [variant], variant
     while v in FROM_VARIANT:
         v = FROM_VARIANT[v]
@@ -196,7 +200,7 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
     on_search = variant in FROM_SEARCH  # against the zoo's stage1_search nets
     base_name = "wide" if on_wide else "search" if on_search else "zoo"
     base = (scores(run_dir(work, "wide"), data, split, True) if on_wide
-            else scores(DEFAULT_RUN, data, split, True) if on_search
+            else scores(run_dir(work, "scale2"), data, split, True) if on_search
             else scores(run, data, split, False))
     wide = scores(run, data, split, True)
     head = ["windows", "method", "metric", "instances", f"{base_name} stage 1",
@@ -215,7 +219,8 @@ def evaluate(split: str = "val", variant: str = "wide", work: Path = WORK, out: 
                              "diff": ci["diff"], "lo": ci["lo"], "hi": ci["hi"]})
     base_text = ("wide: the `wide` variant's nets, WORK/wide-run/stage1_search/ "
                  "(experiments/heatmap.py:wide; the zoo's stage1_search/ until session 19)"
-                 if on_wide else "search: zoo/lmo-tiny's stage1_search/ nets (scale2's)"
+                 if on_wide else "search: the `scale2` variant's nets, WORK/scale2-run/"
+                 "stage1_search/ (the zoo's stage1_search/ in session 19-20)"
                  if on_search else "zoo: zoo/lmo-tiny's stage 1 (experiments/heatmap.py:fast)")
     notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, every "
              f"instance >= 10% visible; the same instances in every row. {base_text} for "

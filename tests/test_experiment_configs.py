@@ -166,9 +166,9 @@ def test_heatmap_test_variant_prepares_its_data(lmo_tiny, tmp_path, monkeypatch)
 
     built = []
 
-    def pool_stub(root, obj_id, n, cfg, seed=0, progress=True):
-        frames = load_object_frames(root, obj_id, "train", max_frames=4)  # the real read
-        built.append((Path(root), obj_id, n, cfg.size, len(frames["rgb"])))
+    def pool_stub(root, obj_id, n, cfg, seed=0, progress=True, splits=("train",)):
+        frames = load_object_frames(root, obj_id, splits[0], max_frames=4)  # the real read
+        built.append((Path(root), obj_id, n, cfg.size, len(frames["rgb"]), tuple(splits)))
         S = cfg.size
         return {"images": np.zeros((n, S, S, 3), np.uint8), "mask": np.zeros((n, S, S), bool),
                 "uv": np.zeros((n, 8, 2), np.float32), "synthetic": np.zeros(n, bool)}
@@ -182,6 +182,7 @@ def test_heatmap_test_variant_prepares_its_data(lmo_tiny, tmp_path, monkeypatch)
     assert [b[:4] for b in built] == [(lmo_tiny, c.heatmap.obj_id, c.heatmap.pool_size,
                                        task.net.heatmap_size)]
     assert built[0][4] >= 1  # train frames holding the object
+    assert built[0][5] == ("train",)  # the real crops of the train split alone (the default)
     assert len(list(tmp_path.glob(f"crop_pool_obj{c.heatmap.obj_id}_*.npz"))) == 1
     assert task.pool["images"].shape[0] == c.heatmap.pool_size
     assert [name for name, _ in task.eval_sets] == ["val"]

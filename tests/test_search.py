@@ -304,9 +304,10 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
                 verified.append((seed, o))
     # pinned: the detector's score alone calls 16 of the 20 absent (frame 1 for every
     # object); its 4 false positives are its measured rate on clutter; verified by stage
-    # 1's peaks on the refined box's window (the pipeline's call), one of them
+    # 1's peaks on the refined box's window (the pipeline's call), none of them (the zoo's
+    # stage1_search nets since session 21; with session 19's, (3, 3) stayed)
     assert called == [(0, 4), (2, 1), (2, 3), (3, 3)], called
-    assert verified == [(3, 3)], verified
+    assert verified == [], verified
     for o in range(1, 6):  # and it calls each object's most visible val instance present
         sdir, im, _, g = max(bop.iter_instances(lmo_tiny, "val", o, 0.1),
                              key=lambda x: x[3].info.visib_fract)
