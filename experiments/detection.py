@@ -1,30 +1,32 @@
 """Detection mode against oracle mode on the same instances (issue 19), with the shipped
 run zoo/lmo-tiny: the search's recall, its false positives on frames without the object,
 its time per frame beside the oracle path's, and the poses of DeepHMap and DeepHMap++ in
-both modes with paired-bootstrap intervals. Writes docs/tables/detection.{md,csv,png}.
+both modes with paired-bootstrap intervals (and, where the run has stage1_search/ nets,
+the GT boxes through those nets: what the search's windows cost the net that sees them).
+Writes docs/tables/detection.{md,csv,png}.
 
     python experiments/detection.py --split val   # development: the absent threshold
     python experiments/detection.py               # the test table, scored once
 
 Instances: every lmo-tiny instance at least 10% visible (BOP19's targets, as every table);
 recall is also given on those at least half visible (the issue's criterion), of the
-search's box and of the final box (final_box_iou: the pose's silhouette box where it
-agrees with the search's). The absent call is the pipeline's (Estimator.presence: the
-detector's score verified by stage 1's confidence on the window); the notes give the
-search's score alone on the same frames beside it. Absent
-frames, where the object is certainly not: ABSENT_FRAMES frames of clutter alone
-(synth/backgrounds.py, the generator of the datasets' backgrounds; seeds of their own per
-split), and for objects outside lm-tiny's library (4 and 5) lm-tiny's frames of the split,
-which show its objects 1-3 (annotated or as distractors): other objects in the scene. An
-lm-tiny frame cannot serve objects 1-3: its distractors are unannotated. Time: Estimator.predict on
-TIME_FRAMES frames with and without the GT box (the first, compiling, left out), the
-search alone, on this machine's CPU; the paper's 130 ms (60 with its parallel trick) is a
-GTX 1080 Ti.
+search's box, of it called present, and of the final box (final_box_iou: the pose's
+silhouette box where it agrees with the search's). The absent call is the pipeline's
+(Estimator.presence: the detector's score verified by stage 1's confidence on the window);
+the notes give the search's score alone on the same frames beside it. Absent frames, where
+the object is certainly not: ABSENT_FRAMES frames of clutter alone (synth/backgrounds.py,
+the generator of the datasets' backgrounds; seeds of their own per split), and for objects
+outside lm-tiny's library (4 and 5) lm-tiny's frames of the split, which show its objects
+1-3 (annotated or as distractors): other objects in the scene. An lm-tiny frame cannot
+serve objects 1-3: its distractors are unannotated. Time: Estimator.predict on TIME_FRAMES
+frames with and without the GT box (the first, compiling, left out), the search alone, on
+this machine's CPU; the paper's 130 ms (60 with its parallel trick) is a GTX 1080 Ti.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -210,6 +212,11 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     thr = est.search_config.absent_threshold
     ev = {m: harness.evaluate(run_dir, data, split, methods=list(METHODS), timings=False,
                               windows=m, estimator=est) for m in harness.WINDOW_MODES}
+    same_net = None  # the GT boxes through the search's stage-1 nets: the search's own cost
+    if est.stage1_search and sorted(est.stage1_search) == sorted(est.stage1):
+        same_net = harness.evaluate(run_dir, data, split, methods=list(METHODS),
+                                    timings=False, windows="oracle", estimator=dataclasses.replace(
+                                        est, stage1=est.stage1_search))
     rows, pooled = [], {k: ([], []) for k in (("deephmap", "proj2d_5px"),
                                               ("deephmappp", "proj2d_5px"),
                                               ("deephmap", "add_0.1d"),
@@ -249,6 +256,10 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         rows.append(row)
     ci = {mk: paired_bootstrap(np.concatenate(a), np.concatenate(b))
           for mk, (a, b) in pooled.items()}
+    same = {} if same_net is None else {  # the GT boxes through the search's nets: (acc, CI)
+        mk: (float(c.mean()), paired_bootstrap(c, np.concatenate(pooled[mk][1])))
+        for mk in pooled for c in [np.concatenate([correct(same_net, o, *mk)
+                                                   for o in ev["search"].objects])]}
     hit = np.concatenate([(r.search["iou"] >= 0.5) & r.search["present"]
                           for r in ev["search"].objects.values()])
     def _mean(values):  # nan when no object has the column (other=False: no other frames)
@@ -297,6 +308,11 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         "box by IoU >= 0.5, else the search's box (final_box_iou).",
         "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
         + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
+        *([] if not same else [
+            "The GT boxes through the search's stage-1 nets (stage1_search/; the oracle "
+            "columns use stage1/): " + "; ".join(
+                f"{m} {k} {100 * same[(m, k)][0]:.1f}%, search - that "
+                f"{ci_text(same[(m, k)][1])}" for m, k in same) + "."]),
         "Where the 2-D 5 px gap lies (points of all instances, pooled): "
         + "; ".join(f"{m} {_gap_split(*pooled[(m, 'proj2d_5px')], hit)}" for m in METHODS)
         + ".",

@@ -70,9 +70,10 @@ class SearchConfig:
     lmo-tiny val (221 instances at least half visible, 150 clutter frames, 60 frames of
     other objects; `python experiments/detection.py --split val`) the verified call makes
     half the errors of the score alone. verified_threshold 0.34: the fewest errors there
-    with the zoo's stage1_search nets (0.36 with the nets they replaced); a run whose
-    search windows go through another net should choose its own (docs/results.md
-    "Detection mode")."""
+    with session 19's stage1_search nets (0.36 with the nets they replaced); with the zoo's
+    since session 21 (`pbr`) 0.33 and 0.35 tie at 12 errors of 431 and 0.34 makes 14, so
+    it stays; a run whose search windows go through another net should choose its own
+    (docs/results.md "Detection mode")."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
