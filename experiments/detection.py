@@ -36,6 +36,7 @@ import numpy as np
 from zoo_eval import DEFAULT_RUN, OUT, SPLIT, ci_text, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
+LABEL = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
 ABSENT_FRAMES = 30
 ABSENT_SEED = 19
 TIME_FRAMES = 9
@@ -81,7 +82,14 @@ def absent_scores(est, K, obj_id: int, split: str, other: Path | None) -> dict:
     return out
 
 
-def final_box_iou(r, model, method: str = "deephmap") -> np.ndarray:
+FINAL_BOX_METHOD = "deephmappp"
+"""Whose pose gives the final box: DeepHMap++'s, chosen on val (session 21, the pbr nets;
+221 instances >= 50% visible, pooled): its final box found 1.8 [+0.5, +3.6] points more
+than the search's box and than DeepHMap's final box (which found as many as the search's
+box), at the same agreement IoU 0.5."""
+
+
+def final_box_iou(r, model, method: str = FINAL_BOX_METHOD) -> np.ndarray:
     """(W,) IoU with the GT bbox_obj of each search instance's final box: the silhouette
     box of the method's pose (tracking.pose_box, the GT box's convention) where the pose is
     valid and its box overlaps the search's box by IoU >= 0.5, else the search's box."""
@@ -237,6 +245,7 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
                "instances_visib50": int(half.sum()),
                "recall": float(np.mean(s["iou"] >= 0.5)),
                "recall_final_visib50": float(np.mean(final[half] >= 0.5)),
+               "recall_final_called_visib50": recalls(final, s["present"], r.visib)[1],
                "corners_in_window": float(np.mean(_inside(r.uv_gt, 128))),
                "present": float(np.mean(s["present"])),
                **{f"fp_{k}": float(np.mean(np.asarray(v)[:, 1] >= s["threshold"]))
@@ -304,8 +313,10 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         "Recall: the search's box has IoU >= 0.5 with the GT box; called present: and the "
         "absent call says present (the operating point the false positives are counted at). "
         "Poses: the same instances in both modes; an instance called absent is a failure. "
-        "Final box: the silhouette box of DeepHMap's pose where it overlaps the search's "
-        "box by IoU >= 0.5, else the search's box (final_box_iou).",
+        f"Final box: the silhouette box of {LABEL[FINAL_BOX_METHOD]}'s pose where it "
+        "overlaps the search's box by IoU >= 0.5, else the search's box (final_box_iou); "
+        "its recall called present (>= 50% visible, mean over objects): "
+        f"{100 * mean['recall_final_called_visib50']:.1f}%.",
         "Search - oracle over every instance, points with 95% paired-bootstrap intervals: "
         + "; ".join(f"{m} {k} {ci_text(ci[(m, k)])}" for m, k in ci) + ".",
         *([] if not same else [

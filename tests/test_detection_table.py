@@ -28,8 +28,9 @@ def test_the_final_box_is_the_poses_silhouette_box_where_it_agrees_with_the_sear
     R, t = np.eye(3), np.array([0.0, 0.0, 1000.0])
     r = SimpleNamespace(
         search={"boxes": search, "gt_boxes": np.repeat(gt[None], 3, 0)},
-        poses={"deephmap": {"R": np.repeat(R[None], 3, 0), "t": np.repeat(t[None], 3, 0),
-                            "ok": np.array([True, True, False])}},
+        poses={det.FINAL_BOX_METHOD: {"R": np.repeat(R[None], 3, 0),
+                                      "t": np.repeat(t[None], 3, 0),
+                                      "ok": np.array([True, True, False])}},
         K=np.repeat(K[None], 3, 0))
     iou = det.final_box_iou(r, SimpleNamespace(vertices=cube))
     # the search's box 2 against the GT: 47 x 47 overlap of 51 x 51 and 53 x 53
