@@ -164,6 +164,8 @@ def test_crop_pool_cuts_from_every_split_it_is_given(lmo_tiny):
     with pytest.raises(bop.BOPFormatError, match=r"real crops cut from the nosuch split"):
         build_crop_pool(lmo_tiny, OBJ, 6, CFG, chunk=6, progress=False,
                         splits=("train", "nosuch"))
+    with pytest.raises(ValueError, match=rf"no split to cut the real crops of object {OBJ}"):
+        build_crop_pool(lmo_tiny, OBJ, 6, CFG, chunk=6, progress=False, splits=())
 
 
 def test_crop_pool_never_changes_the_mix_behind_the_configs_back(lmo_tiny, tmp_path):
