@@ -33,10 +33,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zoo_eval import DEFAULT_RUN, OUT, SPLIT, ci_text, dataset, write
+from zoo_eval import DEFAULT_RUN, LABELS, OUT, SPLIT, ci_text, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
-LABEL = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
 ABSENT_FRAMES = 30
 ABSENT_SEED = 19
 TIME_FRAMES = 9
@@ -240,12 +239,13 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         final = final_box_iou(r, ev["search"].models[o])
         times = frame_times(est, data, o, split, time_frames)
         box_recall, called_recall = recalls(s["iou"], s["present"], r.visib)
+        final_recall, final_called = recalls(final, s["present"], r.visib)
         row = {"obj_id": o, "instances": len(s["iou"]),
                "recall_visib50": box_recall, "recall_called_visib50": called_recall,
                "instances_visib50": int(half.sum()),
                "recall": float(np.mean(s["iou"] >= 0.5)),
-               "recall_final_visib50": float(np.mean(final[half] >= 0.5)),
-               "recall_final_called_visib50": recalls(final, s["present"], r.visib)[1],
+               "recall_final_visib50": final_recall,
+               "recall_final_called_visib50": final_called,
                "corners_in_window": float(np.mean(_inside(r.uv_gt, 128))),
                "present": float(np.mean(s["present"])),
                **{f"fp_{k}": float(np.mean(np.asarray(v)[:, 1] >= s["threshold"]))
@@ -313,7 +313,7 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
         "Recall: the search's box has IoU >= 0.5 with the GT box; called present: and the "
         "absent call says present (the operating point the false positives are counted at). "
         "Poses: the same instances in both modes; an instance called absent is a failure. "
-        f"Final box: the silhouette box of {LABEL[FINAL_BOX_METHOD]}'s pose where it "
+        f"Final box: the silhouette box of {LABELS[FINAL_BOX_METHOD]}'s pose where it "
         "overlaps the search's box by IoU >= 0.5, else the search's box (final_box_iou); "
         "its recall called present (>= 50% visible, mean over objects): "
         f"{100 * mean['recall_final_called_visib50']:.1f}%.",

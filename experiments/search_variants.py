@@ -35,10 +35,9 @@ from pathlib import Path
 
 import numpy as np
 from zoo import OBJ_IDS, REPO, WORK, _timed
-from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
+from zoo_eval import DEFAULT_RUN, LABELS, OUT, ci_text, copy_stages, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
-LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
 METRICS = {"proj2d_5px": "2-D 5 px", "add_0.1d": "ADD(-S) 0.1 d"}
 STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "detector",
           "refiner", "models_info.json")

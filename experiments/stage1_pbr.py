@@ -26,12 +26,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from stage1_wide import METRICS, scores
 from zoo import OBJ_IDS, WORK, _timed, stage1_dir
-from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
+from zoo_eval import DEFAULT_RUN, LABELS, OUT, ci_text, copy_stages, dataset, write
 
-METHODS = ("deephmap", "deephmappp")
-LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
-METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
 OTHER_STAGES = ("grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
                 "models_info.json")
 STEPS = 1500
@@ -71,22 +69,6 @@ def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=prin
     return run
 
 
-def scores(run: Path, data: Path, split: str) -> dict:
-    """{(method, metric): (N,) bool over every object's instances, objects in order}: the
-    run's stage1/ nets on the GT boxes."""
-    from hmapjax import bop
-    from hmapjax.pipeline import harness
-    from hmapjax.pipeline.estimator import Estimator
-    from hmapjax.pipeline.report import correct
-
-    est = Estimator.from_run(run, models_info=bop.load_models_info(
-        data / "models" / "models_info.json"))
-    ev = harness.evaluate(run, data, split, methods=list(METHODS), timings=False,
-                          windows="oracle", estimator=est, progress=True)
-    return {(m, k): np.concatenate([correct(ev, o, m, k) for o in sorted(ev.objects)])
-            for m in METHODS for k in METRICS}
-
-
 def evaluate(variant: str, split: str = "val", work: Path = WORK, out: Path = OUT,
              log=print) -> Path:
     import matplotlib.pyplot as plt
@@ -94,13 +76,14 @@ def evaluate(variant: str, split: str = "val", work: Path = WORK, out: Path = OU
     from hmapjax.metrics import paired_bootstrap
 
     data = dataset("lmo-tiny")
-    base, new = scores(DEFAULT_RUN, data, split), scores(run_dir(work, variant), data, split)
+    base, new = (scores(r, data, split, False, modes=("oracle",))  # each run's stage1/
+                 for r in (DEFAULT_RUN, run_dir(work, variant)))
     head = ["method", "metric", "instances", "zoo stage1/", f"{variant}",
             f"{variant} - zoo [95% CI]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = []
-    for (m, k), a in base.items():
-        b = new[m, k]
+    for (_, m, k), a in base.items():
+        b = new["oracle", m, k]
         ci = paired_bootstrap(a, b)
         lines.append(f"| {LABELS[m]} | {METRICS[k]} | {a.size} | {100 * a.mean():.1f}% | "
                      f"{100 * b.mean():.1f}% | {ci_text(ci)} |")

@@ -30,10 +30,9 @@ from pathlib import Path
 
 import numpy as np
 from zoo import OBJ_IDS, REPO, WORK, _timed, stage1_dir
-from zoo_eval import DEFAULT_RUN, OUT, ci_text, copy_stages, dataset, write
+from zoo_eval import DEFAULT_RUN, LABELS, OUT, ci_text, copy_stages, dataset, write
 
 METHODS = ("deephmap", "deephmappp")
-LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
 MODES = ("oracle", "search")
 METRICS = {"proj2d_5px": "2-D 5 px", "add_01d": "ADD(-S) 0.1 d"}
 ZOO_STAGES = ("stage1", "grouping", "corrnet", "corrnet_nocc", "detector", "refiner",
@@ -159,10 +158,10 @@ def export(work: Path = WORK, dest: Path = DEFAULT_RUN, variant: str = "wide",
     return path
 
 
-def scores(run: Path, data: Path, split: str, wide: bool) -> dict:
-    """{(mode, method, metric): (N,) bool over every object's instances, objects in order}:
-    the zoo's stage 1 for every window (wide=False), or the run's stage1_search nets for
-    every window, oracle ones too (wide=True)."""
+def scores(run: Path, data: Path, split: str, wide: bool, modes=MODES) -> dict:
+    """{(mode, method, metric): (N,) bool over every object's instances, objects in order}
+    for each window mode of `modes`: the run's stage1/ nets for every window (wide=False),
+    or its stage1_search nets for every window, oracle ones too (wide=True)."""
     import dataclasses
 
     from hmapjax import bop
@@ -178,7 +177,7 @@ def scores(run: Path, data: Path, split: str, wide: bool) -> dict:
     else:
         est = dataclasses.replace(est, stage1_search={})
     out = {}
-    for mode in MODES:
+    for mode in modes:
         ev = harness.evaluate(run, data, split, methods=list(METHODS), timings=False,
                               windows=mode, estimator=est, progress=True)
         for m in METHODS:

@@ -31,6 +31,8 @@ OUT = REPO / "docs" / "tables"
 DEFAULT_RUN = REPO / "zoo" / zoo_runs.NAME
 SPLIT = "test"
 """The split every table scores (a dry run of the code on `val` sets it there)."""
+LABELS = {"deephmap": "DeepHMap", "deephmappp": "DeepHMap++"}
+"""The two methods' names in the tables."""
 
 
 def dataset(name: str, work: Path = zoo_runs.WORK) -> Path:
