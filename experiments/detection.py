@@ -6,6 +6,7 @@ the GT boxes through those nets: what the search's windows cost the net that see
 Writes docs/tables/detection.{md,csv,png}.
 
     python experiments/detection.py --split val   # development: the absent threshold
+    python experiments/detection.py --split val --data lmo-tiny-val   # 360 val frames
     python experiments/detection.py               # the test table, scored once
 
 Instances: every lmo-tiny instance at least 10% visible (BOP19's targets, as every table);
@@ -33,7 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zoo_eval import DEFAULT_RUN, LABELS, OUT, SPLIT, ci_text, dataset, write
+from zoo_eval import DEFAULT_RUN, LABELS, OUT, SPLIT, VAL_SETS, ci_text, dataset, set_tag, write
 
 METHODS = ("deephmap", "deephmappp")
 ABSENT_FRAMES = 30
@@ -198,10 +199,11 @@ def _fp(row, kind: str) -> str:
 
 
 def run(run_dir, split: str, data: Path | None = None, other: Path | None = None,
-        out: Path = OUT, time_frames: int = TIME_FRAMES, log=print) -> Path:
+        out: Path = OUT, time_frames: int = TIME_FRAMES, log=print,
+        data_name: str = "lmo-tiny") -> Path:
     """The table (module docstring) of run_dir on data's split (default: the zoo's
-    lmo-tiny), false positives on clutter frames and on other's frames (default lm-tiny;
-    False: clutter alone), written to out."""
+    dataset data_name, lmo-tiny or, for val, lmo-tiny-val), false positives on clutter
+    frames and on other's frames (default lm-tiny; False: clutter alone), written to out."""
     import matplotlib.pyplot as plt
 
     from hmapjax import bop
@@ -210,7 +212,10 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     from hmapjax.pipeline.estimator import Estimator
     from hmapjax.pipeline.report import correct
 
-    data = Path(data) if data is not None else dataset("lmo-tiny")
+    if data_name not in VAL_SETS or (data_name != "lmo-tiny" and split != "val"):
+        raise ValueError(f"--data {data_name!r}: one of {VAL_SETS}, lmo-tiny-val for --split "
+                         "val only")
+    data = Path(data) if data is not None else dataset(data_name)
     other = dataset("lm-tiny") if other is None else other
     other_ids = set(bop.load_models_info(other / "models" / "models_info.json")) \
         if other else set()
@@ -308,7 +313,7 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
                          "table's absent call needs one kind for all of them")
     vthr = float(next(iter(ev["search"].objects.values())).search["threshold"])
     notes = [
-        f"lmo-tiny **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
+        f"{data_name} **{split}** (synthetic, LM-O-like), run {Path(run_dir).name}, search: "
         f"{_searcher(est)} (pipeline/search.py); the absent call: {_absent_call(*verified, vthr)}. "
         "Recall: the search's box has IoU >= 0.5 with the GT box; called present: and the "
         "absent call says present (the operating point the false positives are counted at). "
@@ -356,9 +361,10 @@ def run(run_dir, split: str, data: Path | None = None, other: Path | None = None
     axes[1].set(xlabel="IoU with the GT bbox_obj", ylabel="instances",
                 title="search boxes")
     fig.tight_layout()
-    name = "detection" if split == SPLIT else f"detection_{split}"
-    return write(name, f"Detection mode vs oracle windows, lmo-tiny {split}",
-                 COMMAND + ("" if split == SPLIT else f" --split {split}"),
+    name = "detection" if split == SPLIT else f"detection_{set_tag(split, data_name)}"
+    return write(name, f"Detection mode vs oracle windows, {data_name} {split}",
+                 COMMAND + ("" if split == SPLIT else f" --split {split}")
+                 + ("" if data_name == "lmo-tiny" else f" --data {data_name}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 
@@ -366,8 +372,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", default=str(DEFAULT_RUN))
     ap.add_argument("--split", default=SPLIT, choices=("val", "test"))
+    ap.add_argument("--data", default="lmo-tiny", choices=VAL_SETS,
+                    help="the dataset whose split is scored (lmo-tiny-val: val only)")
     a = ap.parse_args(argv)
-    run(a.run, a.split)
+    if a.data != "lmo-tiny" and a.split != "val":
+        ap.error("--data lmo-tiny-val has a val split only (its test is one frame)")
+    run(a.run, a.split, data_name=a.data)
     return 0
 
 

@@ -45,6 +45,13 @@ from demo import DEMO_FRAMES, _train, demo_preset  # noqa: E402
 OBJ_IDS = (1, 2, 3, 4, 5)
 LM_OBJ_IDS = (1, 2, 3)
 LM_FRAMES = {"train": 1, "val": 30, "test": 120}
+VAL_FRAMES = 360
+"""lmo-tiny-val's val frames: lmo-tiny's val split six times over (its first 60 frames are
+lmo-tiny's own: a frame's seed is its scene's place in the plan and its im_id,
+synth/scenes.py), ~1300 instances of the five objects at least half visible where lmo-tiny's
+60 frames hold 221: a recall near 95% then has a standard error of ~0.6 points, not 1.5,
+so the search's choices (issue 19) are told apart on val. One train and one test frame,
+no train_pbr (nothing trains or is scored on them)."""
 """lm-tiny's frames per scene for the LM tables: one test window per frame, 120 per object
 (one window < 1 point); its train split is not used (stage 1 trains on lmo-tiny)."""
 PBR_FRAMES = 200
@@ -72,12 +79,19 @@ HARDWARE = ("the 2-core development CPU (jax CPU, float32), two trainings at a t
 
 
 def dataset(work: Path, name: str, log=print) -> Path:
-    """WORK/<name> (lmo-tiny or lm-tiny), synthesized when absent or unfinished."""
+    """WORK/<name> (lmo-tiny, lmo-tiny-val or lm-tiny), synthesized when absent or
+    unfinished."""
     from hmapjax.synth.presets import with_frames
     from hmapjax.synth.scenes import synthesize
 
-    preset = with_frames(demo_preset(), pbr=PBR_FRAMES) if name == "lmo-tiny" \
-        else with_frames("lm-tiny", **LM_FRAMES)
+    if name == "lmo-tiny":
+        preset = with_frames(demo_preset(), pbr=PBR_FRAMES)
+    elif name == "lmo-tiny-val":
+        preset = with_frames(demo_preset(), train=1, test=1, val=VAL_FRAMES, pbr=0)
+    elif name == "lm-tiny":
+        preset = with_frames("lm-tiny", **LM_FRAMES)
+    else:
+        raise ValueError(f"unknown dataset {name!r}: lmo-tiny, lmo-tiny-val or lm-tiny")
     log(f"data: {name} -> {work / name}")
     return synthesize(work / name, preset, seed=0)
 

@@ -42,6 +42,16 @@ def dataset(name: str, work: Path = zoo_runs.WORK) -> Path:
     return zoo_runs.dataset(work, name)
 
 
+VAL_SETS = ("lmo-tiny", "lmo-tiny-val")
+"""The datasets a development table may score the val split of: lmo-tiny's own (60 frames)
+or lmo-tiny-val (zoo.VAL_FRAMES, lmo-tiny's 60 and more: experiments/zoo.py)."""
+
+
+def set_tag(split: str, data_name: str = "lmo-tiny") -> str:
+    """A table's split in its file name: 'val', or 'val360' for lmo-tiny-val's."""
+    return split if data_name == "lmo-tiny" else f"{split}{zoo_runs.VAL_FRAMES}"
+
+
 def evaluate(run, data: Path, methods, split: str | None = None):
     """harness.evaluate of `methods` on every window of the split (no runtime table)."""
     from hmapjax.pipeline import harness

@@ -281,6 +281,36 @@ def test_train_pbr_comes_last_in_the_plan():
     assert plan[:-1] == plain and plan[-1] == ("train_pbr", PBR_SCENE_ID, None, 4)
 
 
+def test_more_val_frames_keep_the_val_scenes_place_in_the_plan():
+    from hmapjax.synth.presets import with_frames
+
+    # experiments/zoo.py's lmo-tiny-val: lmo-tiny with one train and test frame, no
+    # train_pbr and 360 val frames; its val scene must keep its index (a scene's seeds),
+    # so that its first frames are lmo-tiny's (the slow test below compares the bytes)
+    p = with_frames("lmo-tiny", train=10, val=60, test=180, pbr=200)
+    big = with_frames(p, train=1, test=1, val=360, pbr=0)
+    a, b = scenes._scene_plan(p, [1, 2, 3]), scenes._scene_plan(big, [1, 2, 3])
+    (i,) = [k for k, x in enumerate(a) if x[0] == "val"]
+    assert b[i] == ("val", a[i][1], None, 360) and len(b) == len(a) - 1
+
+
+@pytest.mark.slow
+def test_more_val_frames_leave_the_first_val_frames_as_they_were(tmp_path):
+    from hmapjax.synth.presets import with_frames
+
+    two = with_frames(dataclasses.replace(PRESETS["lmo-tiny"], n_objects=2), 1, test=2)
+    a = scenes.synthesize(tmp_path / "a", two, progress=False)
+    b = scenes.synthesize(tmp_path / "b", with_frames(two, test=1, val=2), progress=False)
+    ha, hb = _hashes(a), _hashes(b)
+    val0 = [k for k in ha if k.startswith("val/") and "000000." in k]
+    assert len(val0) >= 4 and all(ha[k] == hb[k] for k in val0)  # rgb, depth, masks
+    assert len(bop.load_split(b, "val")[0].images) == 2
+    for ga, gb in zip(bop.load_split(a, "val")[0].images[0].gts,
+                      bop.load_split(b, "val")[0].images[0].gts, strict=True):
+        np.testing.assert_array_equal(ga.R, gb.R)
+        np.testing.assert_array_equal(ga.info.bbox_obj, gb.info.bbox_obj)
+
+
 @pytest.mark.slow
 def test_train_pbr_annotates_every_object_and_leaves_the_other_splits_as_they_were(tmp_path):
     from hmapjax.synth.presets import with_frames
