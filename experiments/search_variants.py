@@ -5,6 +5,8 @@ large costs 5-10 points of 2-D 5 px).
 
     python experiments/search_variants.py train --variant aspect  # ~15-45 min, resumable
     python experiments/search_variants.py eval [--variants aspect] [--split val|test] [--passes 1]
+        [--rerank 1 3]  # rows of each run at each SearchConfig.rerank
+        [--data lmo-tiny-val]  # val: zoo.VAL_FRAMES frames, lmo-tiny's 60 among them
     python experiments/search_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
 VARIANTS: refiners `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its
@@ -35,7 +37,17 @@ from pathlib import Path
 
 import numpy as np
 from zoo import OBJ_IDS, REPO, WORK, _timed
-from zoo_eval import DEFAULT_RUN, LABELS, OUT, ci_text, copy_stages, dataset, write
+from zoo_eval import (
+    DEFAULT_RUN,
+    LABELS,
+    OUT,
+    VAL_SETS,
+    ci_text,
+    copy_stages,
+    dataset,
+    set_tag,
+    write,
+)
 
 METHODS = ("deephmap", "deephmappp")
 METRICS = {"proj2d_5px": "2-D 5 px", "add_0.1d": "ADD(-S) 0.1 d"}
@@ -44,6 +56,9 @@ STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "det
 """A zoo run's stages (and its models_info): a variant's run copies all but its own."""
 PASSES = (1, 2)
 """Refinement passes tried per refiner (SearchConfig.refine)."""
+RERANK = (1,)
+"""The pipeline's choice among the detector's first candidates tried per run
+(SearchConfig.rerank; 1: the detector's best)."""
 VARIANTS = {"sharp": ("refiner", "refiner.py:sharp", []),
             "sharp128": ("refiner", "refiner.py:sharp", ["--config.refiner.hidden=128"]),
             "aspect": ("refiner", "refiner.py:aspect", []),
@@ -134,9 +149,11 @@ def _label(run: Path, name: str) -> str:
 
 
 def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = OUT,
-             log=print, passes=PASSES) -> Path:
+             log=print, passes=PASSES, data_name: str = "lmo-tiny",
+             rerank=RERANK) -> Path:
     """The table of the module docstring for `variants` (default: every trained one), each
-    run's refiner at each of `passes`."""
+    run's refiner at each of `passes` and the pipeline's choice at each of `rerank`, on
+    data_name's split (zoo_eval.VAL_SETS)."""
     import matplotlib.pyplot as plt
     from detection import box_errors
 
@@ -144,7 +161,7 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     from hmapjax.metrics import paired_bootstrap
     from hmapjax.pipeline.estimator import Estimator
 
-    data = dataset("lmo-tiny")
+    data = dataset(data_name)
     info = bop.load_models_info(data / "models" / "models_info.json")
     trained = [v for v in VARIANTS if (run_dir(work, v) / VARIANTS[v][0]).is_dir()]
     variants = list(variants or trained)
@@ -159,10 +176,13 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         if name.startswith("zoo"):
             res["GT boxes (oracle)"] = scores(est, run, data, split, "oracle")
         for k in passes:
-            est = dataclasses.replace(est, search_config=dataclasses.replace(
-                est.search_config, refine=k))
-            res[f"{name}, {k} pass{'es' if k > 1 else ''}"] = scores(est, run, data, split,
-                                                                     "search")
+            for r in rerank:
+                est = dataclasses.replace(est, search_config=dataclasses.replace(
+                    est.search_config, refine=k, rerank=r))
+                chosen = "" if tuple(rerank) == RERANK else \
+                    (", the detector's best" if r == 1 else f", best of {r} by presence")
+                res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = scores(
+                    est, run, data, split, "search")
     base = next(k for k in res if k.startswith("zoo"))
     head = ["windows", "recall (>= 50% visible)", "centre error / side (10/50/90%)",
             "size ratio (10/50/90%)", "aspect ratio (10/50/90%)"] + [
@@ -201,10 +221,12 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     keys = list(dict.fromkeys(k for r in rows for k in r))  # the csv's columns: every row's
     rows = [{k: r.get(k, float("nan")) for k in keys} for r in rows]
     n = len(res[base]["visib"])
-    notes = [f"lmo-tiny **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, {n} "
+    notes = [f"{data_name} **{split}** (synthetic, LM-O-like), objects {list(OBJ_IDS)}, {n} "
              "instances >= 10% visible; the same instances in every row. The search: the "
              "run's detector (the zoo's but in a detector variant's row), then its refiner's "
-             "passes (SearchConfig.refine); every other stage is the zoo's (stage1_search/ "
+             "passes (SearchConfig.refine), the pipeline's choice among its first "
+             "candidates (SearchConfig.rerank, Estimator.choose: the detector's best unless "
+             "the rows say); every other stage is the zoo's (stage1_search/ "
              "for the search's windows). In brackets: the "
              f"row minus `{base}`, points with a 95% paired-bootstrap interval (recall: of "
              "the instances >= 50% visible, pooled over objects). Boxes: "
@@ -217,15 +239,19 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     ax.set_xticks(x, [r["windows"] for r in rows], fontsize=7, rotation=15)
     refiners = all(VARIANTS[v][0] == "refiner" for v in variants)
     what = "Box refiners" if refiners else "The search's stages"
-    ax.set(ylabel="instances passing (%)", title=f"{what}, lmo-tiny {split}")
+    ax.set(ylabel="instances passing (%)", title=f"{what}, {data_name} {split}")
     ax.legend()
     fig.tight_layout()
-    return write(f"{'refiner' if refiners else 'search'}_{'_'.join(variants)}_{split}",
-                 f"{what}: {', '.join(variants)} beside the zoo's, lmo-tiny {split}",
+    tag = set_tag(split, data_name)
+    return write(f"{'refiner' if refiners else 'search'}_{'_'.join(variants)}_{tag}",
+                 f"{what}: {', '.join(variants)} beside the zoo's, {data_name} {split}",
                  f"{COMMAND} eval --variants {' '.join(variants)}"
                  + ("" if split == "val" else f" --split {split}")
+                 + ("" if data_name == "lmo-tiny" else f" --data {data_name}")
                  + ("" if tuple(passes) == PASSES else
-                    f" --passes {' '.join(map(str, passes))}"),
+                    f" --passes {' '.join(map(str, passes))}")
+                 + ("" if tuple(rerank) == RERANK else
+                    f" --rerank {' '.join(map(str, rerank))}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 
@@ -238,14 +264,21 @@ def main(argv=None) -> int:
                     help="eval: the variants beside the zoo's (default: every trained one)")
     ap.add_argument("--passes", nargs="+", type=int, default=list(PASSES),
                     help="eval: the refiner's passes in each run's rows")
+    ap.add_argument("--rerank", nargs="+", type=int, default=list(RERANK),
+                    help="eval: the candidates the pipeline chooses among in each run's rows")
+    ap.add_argument("--data", default="lmo-tiny", choices=VAL_SETS,
+                    help="eval: the dataset whose split is scored (lmo-tiny-val: val only)")
     args = ap.parse_args(argv)
+    if args.data != "lmo-tiny" and args.split != "val":
+        ap.error("--data lmo-tiny-val has a val split only (its test is one frame)")
     made = {"train": train, "export": export}
     if args.cmd in made:
         if args.variant is None:
             ap.error(f"{args.cmd} needs --variant ({', '.join(VARIANTS)})")
         print(f"wrote {made[args.cmd](args.variant)}")
     else:
-        evaluate(args.split, args.variants, passes=tuple(args.passes))
+        evaluate(args.split, args.variants, passes=tuple(args.passes), data_name=args.data,
+                 rerank=tuple(args.rerank))
     return 0
 
 if __name__ == "__main__":

@@ -302,17 +302,61 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
             _, _, p, thr = zoo_estimator.search_presence(rgb, K, o)  # the pipeline's call
             if p >= thr:
                 verified.append((seed, o))
-    # pinned: the detector's score alone calls 16 of the 20 absent (frame 1 for every
-    # object); its 4 false positives are its measured rate on clutter; verified by stage
-    # 1's peaks on the refined box's window (the pipeline's call), none of them (the zoo's
-    # stage1_search nets since session 21; with session 19's, (3, 3) stayed)
-    assert called == [(0, 4), (2, 1), (2, 3), (3, 3)], called
-    assert verified == [], verified
+    # pinned: the detector's score alone (of the candidate the pipeline chooses) calls 17
+    # of the 20 absent (frame 1 for every object); its 3 false positives are its measured
+    # rate on clutter (session 22's det3000 detector; the 1500-step one before it made 4);
+    # verified by stage 1's peaks on the refined box's window (the pipeline's call), one
+    # of them, (3, 3) (none with session 21's detector and its best candidate alone: the
+    # choice among 3 by presence, SearchConfig.rerank, gives clutter three tries)
+    assert called == [(0, 2), (2, 1), (3, 3)], called
+    assert verified == [(3, 3)], verified
     for o in range(1, 6):  # and it calls each object's most visible val instance present
         sdir, im, _, g = max(bop.iter_instances(lmo_tiny, "val", o, 0.1),
                              key=lambda x: x[3].info.visib_fract)
         _, _, p, thr = zoo_estimator.search_presence(bop.load_image(sdir, im.im_id), im.K, o)
         assert p >= thr, (o, p)
+
+
+def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_estimator):
+    # Estimator.choose: of the detector's first `rerank` candidates, the one whose presence
+    # score is highest, against each candidate's window through stage 1 alone, one at a
+    # time, and the geometric mean written out here
+    import dataclasses
+
+    from hmapjax import bop
+    from hmapjax.synth.backgrounds import background
+
+    est = zoo_estimator
+    k = est.search_config.rerank
+    assert k == 3
+    frames = [(bop.load_image(sdir, im.im_id), im.K) for split in ("val", "test")
+              for sdir, im, _, _ in bop.iter_instances(lmo_tiny, split, 1, 0.0)]
+    K = frames[0][1]
+    frames += [(np.round(255 * np.asarray(background(jax.random.key(100 + s), 480, 640)))
+                .astype(np.uint8), K) for s in range(2)]  # clutter: weak candidates
+    moved = 0
+    for rgb, K in frames:
+        for o in range(1, 6):
+            found = est.search(rgb, K, o)
+            pres = []
+            for box, score in zip(found.boxes[:k], found.scores[:k], strict=True):
+                w, A = est.windows(rgb, K, o, [box])
+                hm, _ = est.heatmaps(o, w, A, searched=True)
+                c = float(np.max(np.asarray(hm, np.float64), axis=(1, 2)).clip(0).mean())
+                pres.append(np.sqrt(max(float(score), 0.0) * c))
+            i = int(np.argmax(pres))
+            box, score = est.choose(rgb, K, o, found)
+            np.testing.assert_allclose(box, found.boxes[i], atol=1e-5)
+            assert score == pytest.approx(float(found.scores[i]))
+            np.testing.assert_allclose(est.search_window(rgb, K, o)[0], box, atol=1e-5)
+            moved += i != 0
+    # pinned: the choices (of 50) that are not the detector's best
+    assert moved == 10, moved
+    one = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
+                                                                     rerank=1))
+    rgb, K = frames[-1]
+    found = one.search(rgb, K, 1)
+    np.testing.assert_allclose(one.choose(rgb, K, 1, found)[0], found.boxes[0])
 
 
 def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tiny,

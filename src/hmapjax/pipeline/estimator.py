@@ -23,7 +23,8 @@ say so) is squared and enlarged by data.windows.DEFAULT_SCALE, as in training; w
 box, `search` finds one (pipeline/search.py, detection mode): the run's detector when it
 has one (a `detector/` workdir of task detector; its boxes then moved by the box refiner
 when there is a `refiner/` workdir), else stage 1's own coarse-to-fine sliding-window
-search; `search_window` is its best box and score, and `presence` the absent call made
+search; `search_window` is its best box and score (`choose`: with a detector, the best of
+its first candidates by their presence scores), and `presence` the absent call made
 once stage 1 has seen that box's window (search.presence). The search's windows go through the
 object's `stage1_search/obj_XXXXXX/` net when the run has one (task heatmap with
 heatmap.windows "search": trained on windows off like the search's boxes), else through
@@ -279,8 +280,25 @@ class Estimator:
 
     def search_window(self, image, K, obj_id: int):
         """The search's best box (bbox xywh) and its score (search.present: the search's own
-        call; the pipeline's is `presence`)."""
-        return self.search(image, K, obj_id).best()
+        call; the pipeline's is `presence`): `choose` of its candidates."""
+        return self.choose(image, K, obj_id, self.search(image, K, obj_id))
+
+    def choose(self, image, K, obj_id: int, found: search.Detections):
+        """The box (bbox xywh) and score of the search's candidates `found` that the
+        pipeline takes: with search_config.rerank > 1 and the presence call verified (a
+        detector's scores), of the first `rerank` candidates the one whose presence score
+        (`presence`: stage 1 run on each one's window, in one batch) is highest, else the
+        search's best."""
+        k = min(self.search_config.rerank, len(found.boxes))
+        if k < 2 or not (self.search_config.verify and self.detects(obj_id)):
+            return found.best()
+        boxes = np.asarray(found.boxes[:self.search_config.rerank], np.float64)
+        pad = np.concatenate([boxes, np.repeat(boxes[-1:], self.search_config.rerank - k, 0)])
+        w, A = self.windows(image, K, obj_id, pad)  # one shape per config: one compile
+        hm, _ = self.heatmaps(obj_id, w, A, searched=True)
+        p, _ = self.presence(obj_id, found.scores[:k], search.window_confidence(hm)[:k])
+        i = int(np.argmax(p))
+        return np.asarray(boxes[i], np.float64), float(found.scores[i])
 
     def presence(self, obj_id: int, scores, confidence):
         """The pipeline's absent call on search windows: (presence scores (W,), threshold)
@@ -324,7 +342,8 @@ class Estimator:
         found = {}
         if todo:  # every object without a box in one search of the frame
             t0 = time.perf_counter()
-            found = {o: d.best() for o, d in self.search_objects(image, K, todo).items()}
+            found = {o: self.choose(image, K, o, d)
+                     for o, d in self.search_objects(image, K, todo).items()}
             times["search"] = 1e3 * (time.perf_counter() - t0)
         for obj_id in obj_ids:
             box = boxes.get(obj_id)

@@ -73,7 +73,19 @@ class SearchConfig:
     with session 19's stage1_search nets (0.36 with the nets they replaced); with the zoo's
     since session 21 (`pbr`) 0.33 and 0.35 tie at 12 errors of 431 and 0.34 makes 14, so
     it stays; a run whose search windows go through another net should choose its own
-    (docs/results.md "Detection mode")."""
+    (docs/results.md "Detection mode").
+
+    rerank: the pipeline takes, of the detector's first `rerank` candidates (after NMS and
+    the refiner), the one with the highest verified presence score (Estimator.choose;
+    1: the detector's best). Where the detector's best is on another object or clutter,
+    stage 1's peaks on its window are weak. Chosen on lmo-tiny-val's 360 val frames (1376
+    instances at least half visible; `python experiments/search_variants.py eval
+    --variants det3000 --data lmo-tiny-val --passes 1 --rerank 1 3`,
+    docs/tables/search_det3000_val360.md): with the zoo's det3000 detector, recall (mean
+    over objects) 95.0% at 1, 96.5% at 3, DeepHMap 2-D 5 px 63.6 -> 64.3%. Two and six
+    candidates (a throwaway script, the same instances, pooled) found 0.1 points fewer and
+    0.1 more than three, six at twice the extra stage-1 windows (three: two more per object
+    and frame)."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
@@ -85,6 +97,7 @@ class SearchConfig:
     refine: int = 1
     verify: bool = True
     verified_threshold: float = 0.34
+    rerank: int = 3
 
 
 class Detections(NamedTuple):
