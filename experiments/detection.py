@@ -162,10 +162,15 @@ def _searcher(est) -> str:
     """Which search the run has, for the notes."""
     if est.detector is None:
         return "stage 1 alone"
+    out = "the detector"
     if est.refiner is not None and est.search_config.refine:
-        return (f"the detector, its boxes moved by {est.search_config.refine} pass"
+        out += (f", its boxes moved by {est.search_config.refine} pass"
                 f"{'es' if est.search_config.refine > 1 else ''} of the box refiner")
-    return "the detector"
+    k = est.search_config.rerank
+    if k > 1 and est.search_config.verify:
+        out += (f", of its first {k} candidates the one with the highest presence score "
+                "(Estimator.choose)")
+    return out
 
 
 def _absent_call(verified: bool, threshold: float) -> str:

@@ -72,8 +72,12 @@ class SearchConfig:
     half the errors of the score alone. verified_threshold 0.34: the fewest errors there
     with session 19's stage1_search nets (0.36 with the nets they replaced); with the zoo's
     since session 21 (`pbr`) 0.33 and 0.35 tie at 12 errors of 431 and 0.34 makes 14, so
-    it stays; a run whose search windows go through another net should choose its own
-    (docs/results.md "Detection mode").
+    it stays; with session 22's det3000 detector and `rerank` 3, on lmo-tiny-val's val
+    (1376 present instances, the same 210 absent frames; `python experiments/detection.py
+    --split val --data lmo-tiny-val`) the fewest errors are at 0.32, 43 against 0.34's 47
+    (a throwaway count over 0.28-0.39): within noise, kept (0.32 would call 12 absent
+    frames present, not 7). A run whose search windows go through another net should
+    choose its own (docs/results.md "Detection mode").
 
     rerank: the pipeline takes, of the detector's first `rerank` candidates (after NMS and
     the refiner), the one with the highest verified presence score (Estimator.choose;
