@@ -45,15 +45,15 @@ from demo import DEMO_FRAMES, _train, demo_preset  # noqa: E402
 OBJ_IDS = (1, 2, 3, 4, 5)
 LM_OBJ_IDS = (1, 2, 3)
 LM_FRAMES = {"train": 1, "val": 30, "test": 120}
+"""lm-tiny's frames per scene for the LM tables: one test window per frame, 120 per object
+(one window < 1 point); its train split is not used (stage 1 trains on lmo-tiny)."""
 VAL_FRAMES = 360
 """lmo-tiny-val's val frames: lmo-tiny's val split six times over (its first 60 frames are
 lmo-tiny's own: a frame's seed is its scene's place in the plan and its im_id,
-synth/scenes.py), ~1300 instances of the five objects at least half visible where lmo-tiny's
+synth/scenes.py), 1376 instances of the five objects at least half visible where lmo-tiny's
 60 frames hold 221: a recall near 95% then has a standard error of ~0.6 points, not 1.5,
 so the search's choices (issue 19) are told apart on val. One train and one test frame,
 no train_pbr (nothing trains or is scored on them)."""
-"""lm-tiny's frames per scene for the LM tables: one test window per frame, 120 per object
-(one window < 1 point); its train split is not used (stage 1 trains on lmo-tiny)."""
 PBR_FRAMES = 200
 """train_pbr frames of the zoo's lmo-tiny, the detector's training frames (every object
 annotated, ~1.2 s each to render on 2 cores: ~4 min)."""
