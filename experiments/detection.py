@@ -61,7 +61,8 @@ def clutter_frames(split: str, n: int = ABSENT_FRAMES):
 
 
 def absent_scores(est, K, obj_id: int, split: str, other: Path | None) -> dict:
-    """obj_id's search on frames without it: {"clutter": [(the search's best score, the
+    """obj_id's search on frames without it: {"clutter": [(the search's score (of the
+    candidate Estimator.choose takes), the
     pipeline's presence score (Estimator.search_presence)), ...], "others": [...]} (others:
     up to ABSENT_FRAMES frames of the dataset `other`'s split, whose library lacks obj_id;
     empty when other is None)."""

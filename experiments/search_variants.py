@@ -56,9 +56,10 @@ STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "det
 """A zoo run's stages (and its models_info): a variant's run copies all but its own."""
 PASSES = (1, 2)
 """Refinement passes tried per refiner (SearchConfig.refine)."""
-RERANK = (1,)
+RERANK = (3,)
 """The pipeline's choice among the detector's first candidates tried per run
-(SearchConfig.rerank; 1: the detector's best)."""
+(SearchConfig.rerank, the shipped 3 unless --rerank says; 1: the detector's best;
+tests/test_search_variants.py keeps it the SearchConfig default)."""
 VARIANTS = {"sharp": ("refiner", "refiner.py:sharp", []),
             "sharp128": ("refiner", "refiner.py:sharp", ["--config.refiner.hidden=128"]),
             "aspect": ("refiner", "refiner.py:aspect", []),
@@ -181,6 +182,8 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
                     est.search_config, refine=k, rerank=r))
                 chosen = "" if tuple(rerank) == RERANK else \
                     (", the detector's best" if r == 1 else f", best of {r} by presence")
+                if r < 1:
+                    raise ValueError(f"--rerank {r}: at least 1 (1: the detector's best)")
                 res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = scores(
                     est, run, data, split, "search")
     base = next(k for k in res if k.startswith("zoo"))
@@ -225,8 +228,8 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
              "instances >= 10% visible; the same instances in every row. The search: the "
              "run's detector (the zoo's but in a detector variant's row), then its refiner's "
              "passes (SearchConfig.refine), the pipeline's choice among its first "
-             "candidates (SearchConfig.rerank, Estimator.choose: the detector's best unless "
-             "the rows say); every other stage is the zoo's (stage1_search/ "
+             f"candidates (SearchConfig.rerank, Estimator.choose: of {RERANK[0]} unless the "
+             "rows say); every other stage is the zoo's (stage1_search/ "
              "for the search's windows). In brackets: the "
              f"row minus `{base}`, points with a 95% paired-bootstrap interval (recall: of "
              "the instances >= 50% visible, pooled over objects). Boxes: "

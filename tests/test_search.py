@@ -302,7 +302,8 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
             _, _, p, thr = zoo_estimator.search_presence(rgb, K, o)  # the pipeline's call
             if p >= thr:
                 verified.append((seed, o))
-    # pinned: the detector's score alone (of the candidate the pipeline chooses) calls 17
+    # pinned: the detector's score alone (of the candidate `est`, without the refiner,
+    # chooses among its unrefined ones) calls 17
     # of the 20 absent (frame 1 for every object); its 3 false positives are its measured
     # rate on clutter (session 22's det3000 detector; the 1500-step one before it made 4);
     # verified by stage 1's peaks on the refined box's window (the pipeline's call), one
@@ -321,8 +322,6 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
     # Estimator.choose: of the detector's first `rerank` candidates, the one whose presence
     # score is highest, against each candidate's window through stage 1 alone, one at a
     # time, and the geometric mean written out here
-    import dataclasses
-
     from hmapjax import bop
     from hmapjax.synth.backgrounds import background
 
@@ -350,12 +349,17 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
             assert score == pytest.approx(float(found.scores[i]))
             np.testing.assert_allclose(est.search_window(rgb, K, o)[0], box, atol=1e-5)
             moved += i != 0
+            # fewer candidates than `rerank`: the batch padded, the choice among those
+            two = search.Detections(found.boxes[:2], found.scores[:2])
+            np.testing.assert_allclose(est.choose(rgb, K, o, two)[0],
+                                       found.boxes[int(np.argmax(pres[:2]))], atol=1e-5)
     # pinned: the choices (of 50) that are not the detector's best
     assert moved == 10, moved
     one = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
                                                                      rerank=1))
     rgb, K = frames[-1]
     found = one.search(rgb, K, 1)
+    assert one.choose(rgb, K, 1, found)[1] == float(found.scores[0])
     np.testing.assert_allclose(one.choose(rgb, K, 1, found)[0], found.boxes[0])
 
 

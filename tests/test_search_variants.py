@@ -57,3 +57,10 @@ def test_a_refiner_variant_keeps_the_zoos_detector(tmp_path, monkeypatch):
     assert spec == "refiner.py:sharp" and wd == run / "refiner"
     assert over[0].startswith("--config.refiner.dataset=") and over[-1] == \
         "--config.refiner.hidden=128"
+
+
+def test_a_plain_eval_scores_the_pipelines_own_choice_among_candidates():
+    from hmapjax.pipeline.search import SearchConfig
+
+    sv = load("search_variants")
+    assert sv.RERANK == (SearchConfig().rerank,)

@@ -279,7 +279,7 @@ class Estimator:
         return np.asarray(out[obj_id].boxes[0], np.float64)
 
     def search_window(self, image, K, obj_id: int):
-        """The search's best box (bbox xywh) and its score (search.present: the search's own
+        """The search's box (bbox xywh) and its score (search.present: the search's own
         call; the pipeline's is `presence`): `choose` of its candidates."""
         return self.choose(image, K, obj_id, self.search(image, K, obj_id))
 
@@ -312,8 +312,9 @@ class Estimator:
         return self.detector is not None and obj_id in self.detector_channels
 
     def search_presence(self, image, K, obj_id: int):
-        """The search's best box in a frame (bbox xywh), its score, its presence score and
-        the threshold that must reach (`presence`: stage 1 run on the box's window)."""
+        """The search's box in a frame (bbox xywh; `search_window`), its score, its presence
+        score and the threshold that must reach (`presence`: stage 1 run on the box's
+        window)."""
         box, score = self.search_window(image, K, obj_id)
         w, A = self.windows(image, K, obj_id, [box])
         hm, _ = self.heatmaps(obj_id, w, A, searched=True)

@@ -21,9 +21,11 @@ windows:
 
 Both return `Detections`: boxes (k,4) bbox xywh in frame px (before the window's
 DEFAULT_SCALE), scores (k,) best first. `present(score, config)` is the search's own
-"object absent" decision: a best score under SearchConfig.absent_threshold (chosen on val
-frames with and without the object) says the object is not in the frame. The pipeline
-(Estimator.predict, harness.evaluate) decides after stage 1 has seen the best box's window:
+"object absent" decision: a score under SearchConfig.absent_threshold (chosen on val
+frames with and without the object, on the detector's best candidates; the pipeline gives
+it the chosen candidate's, Estimator.choose) says the object is not in the frame. The
+pipeline (Estimator.predict, harness.evaluate) decides after stage 1 has seen the chosen
+box's window:
 `presence` verifies a detector's score with stage 1's confidence on that window
 (`window_confidence`: the mean of its merged heatmaps' 8 channel peaks), their geometric
 mean against SearchConfig.verified_threshold (`verified`).
@@ -88,8 +90,8 @@ class SearchConfig:
     docs/tables/search_det3000_val360.md): with the zoo's det3000 detector, recall (mean
     over objects) 95.0% at 1, 96.5% at 3, DeepHMap 2-D 5 px 63.6 -> 64.3%. Two and six
     candidates (a throwaway script, the same instances, pooled) found 0.1 points fewer and
-    0.1 more than three, six at twice the extra stage-1 windows (three: two more per object
-    and frame)."""
+    0.1 more than three. The cost: stage 1 on `rerank` windows per object and frame (one
+    batch, padded to `rerank`) before the chosen window's own pass."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
