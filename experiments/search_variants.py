@@ -63,12 +63,16 @@ tests/test_search_variants.py keeps it the SearchConfig default)."""
 VARIANTS = {"sharp": ("refiner", "refiner.py:sharp", []),
             "sharp128": ("refiner", "refiner.py:sharp", ["--config.refiner.hidden=128"]),
             "aspect": ("refiner", "refiner.py:aspect", []),
-            "det3000": ("detector", "detector.py:fast", ["--config.steps=3000"])}
+            "det3000": ("detector", "detector.py:fast", ["--config.steps=3000"]),
+            "det6000": ("detector", "detector.py:fast", ["--config.steps=6000"])}
 """variant: (stage, recipe, overrides). `sharp` (96 px windows, a 64-wide dense layer:
 ~190 k parameters) and beside it `sharp128` (fast's 128-wide dense layer: ~340 k; exported,
 it would take the zoo ~0.1 MB over its 20 MB budget, tests/test_zoo.py); `aspect`: fast's
 net and windows with a fourth output, the aspect ratio (180 k parameters); `det3000`: the
-zoo's detector recipe and net, 3000 steps (its warm-up and cosine over the 3000)."""
+zoo's detector recipe and net, 3000 steps (its warm-up and cosine over the 3000; the
+zoo's detector since session 22); `det6000`: the same, 6000 steps (det3000's val recall was
+still rising at its last step; started in session 22, not yet measured: `train` resumes
+it)."""
 COMMAND = "python experiments/search_variants.py"
 
 
