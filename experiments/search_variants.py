@@ -166,6 +166,8 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     from hmapjax.metrics import paired_bootstrap
     from hmapjax.pipeline.estimator import Estimator
 
+    if min(rerank) < 1:  # before any evaluation runs
+        raise ValueError(f"--rerank {min(rerank)}: at least 1 (1: the detector's best)")
     data = dataset(data_name)
     info = bop.load_models_info(data / "models" / "models_info.json")
     trained = [v for v in VARIANTS if (run_dir(work, v) / VARIANTS[v][0]).is_dir()]
@@ -186,8 +188,6 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
                     est.search_config, refine=k, rerank=r))
                 chosen = "" if tuple(rerank) == RERANK else \
                     (", the detector's best" if r == 1 else f", best of {r} by presence")
-                if r < 1:
-                    raise ValueError(f"--rerank {r}: at least 1 (1: the detector's best)")
                 res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = scores(
                     est, run, data, split, "search")
     base = next(k for k in res if k.startswith("zoo"))

@@ -289,16 +289,22 @@ class Estimator:
         detector's scores), of the first `rerank` candidates the one whose presence score
         (`presence`: stage 1 run on each one's window, in one batch) is highest, else the
         search's best."""
+        return self._choose(image, K, obj_id, found)[:2]
+
+    def _choose(self, image, K, obj_id: int, found: search.Detections):
+        """`choose`'s (box, score) and stage 1's confidence on the box's window where it was
+        computed on the way (else None)."""
         k = min(self.search_config.rerank, len(found.boxes))
         if k < 2 or not (self.search_config.verify and self.detects(obj_id)):
-            return found.best()
+            return (*found.best(), None)
         boxes = np.asarray(found.boxes[:self.search_config.rerank], np.float64)
         pad = np.concatenate([boxes, np.repeat(boxes[-1:], self.search_config.rerank - k, 0)])
         w, A = self.windows(image, K, obj_id, pad)  # one shape per config: one compile
         hm, _ = self.heatmaps(obj_id, w, A, searched=True)
-        p, _ = self.presence(obj_id, found.scores[:k], search.window_confidence(hm)[:k])
+        conf = search.window_confidence(hm)[:k]
+        p, _ = self.presence(obj_id, found.scores[:k], conf)
         i = int(np.argmax(p))
-        return np.asarray(boxes[i], np.float64), float(found.scores[i])
+        return np.asarray(boxes[i], np.float64), float(found.scores[i]), float(conf[i])
 
     def presence(self, obj_id: int, scores, confidence):
         """The pipeline's absent call on search windows: (presence scores (W,), threshold)
@@ -313,12 +319,13 @@ class Estimator:
 
     def search_presence(self, image, K, obj_id: int):
         """The search's box in a frame (bbox xywh; `search_window`), its score, its presence
-        score and the threshold that must reach (`presence`: stage 1 run on the box's
-        window)."""
-        box, score = self.search_window(image, K, obj_id)
-        w, A = self.windows(image, K, obj_id, [box])
-        hm, _ = self.heatmaps(obj_id, w, A, searched=True)
-        p, thr = self.presence(obj_id, [score], search.window_confidence(hm))
+        score and the threshold that must reach (`presence`: stage 1's confidence on the
+        box's window, from the choice's batch where it ran one)."""
+        box, score, conf = self._choose(image, K, obj_id, self.search(image, K, obj_id))
+        if conf is None:  # not computed by the choice: stage 1 on the box's window
+            w, A = self.windows(image, K, obj_id, [box])
+            conf = search.window_confidence(self.heatmaps(obj_id, w, A, searched=True)[0])[0]
+        p, thr = self.presence(obj_id, [score], [conf])
         return box, score, float(p[0]), thr
 
     # -- the pipeline -----------------------------------------------------------------------
