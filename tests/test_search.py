@@ -446,3 +446,38 @@ def test_predict_frames_calls_absent_a_searched_frame_its_score_and_stage1_do_no
                            jax.random.PRNGKey(0),  # the same shapes: no new compile
                            searched=[(box, 0.5), None, (box, 0.4)])["deephmap"]
     assert list(r["valid"]) == [True, True, False]  # the score alone against 0.46
+
+
+def test_predict_takes_stage_1_of_the_chosen_window_from_the_choice(lmo_tiny, zoo_estimator,
+                                                                    monkeypatch):
+    # Estimator.predict without a box: stage 1 runs once per object, on the choice's batch
+    # of candidates; the chosen window's heatmaps from it are those of the window alone
+    # and give the poses that running stage 1 on it again gives
+    from hmapjax import bop
+    from hmapjax.pipeline.estimator import Estimator
+
+    est = zoo_estimator
+    sdir, im, _, _ = next(bop.iter_instances(lmo_tiny, "val", 2, 0.5))
+    rgb, K = bop.load_image(sdir, im.im_id), im.K
+    c = est.search_choice(rgb, K, 2)
+    w, A = est.windows(rgb, K, 2, [c.box])
+    hm, A = est.heatmaps(2, w, A, searched=True)
+    np.testing.assert_allclose(c.heatmaps, hm, atol=1e-5)
+    np.testing.assert_allclose(c.A, A, atol=1e-4)
+    assert c.confidence == pytest.approx(float(search.window_confidence(hm)[0]), abs=1e-6)
+    batches = []
+    heatmaps = Estimator.heatmaps
+
+    def counted(self, obj_id, windows, *a, **k):
+        batches.append(len(windows))
+        return heatmaps(self, obj_id, windows, *a, **k)
+
+    monkeypatch.setattr(Estimator, "heatmaps", counted)
+    out = est.predict(rgb, K, [2], methods=["deephmap"])
+    assert batches == [est.search_config.rerank]  # the choice's batch, not the window again
+    again = est.predict_frames([rgb], K, 2, [None], ["deephmap"], jax.random.PRNGKey(0),
+                               searched=[(c.box, c.score)])["deephmap"]
+    assert batches[1:] == [1]  # a (box, score) alone: stage 1 on its window
+    np.testing.assert_allclose(out[2]["deephmap"]["t"], again["t"][0], rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(out[2]["deephmap"]["R"], again["R"][0], atol=1e-4)
+    assert out[2]["deephmap"]["valid"] == bool(again["valid"][0])

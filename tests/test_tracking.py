@@ -10,6 +10,7 @@ import pytest
 
 from hmapjax import bop
 from hmapjax.pipeline import search, tracking
+from hmapjax.pipeline.estimator import Choice
 
 
 def test_pose_box_by_hand_and_behind_the_camera():
@@ -56,9 +57,9 @@ class _Scripted:
         self.calls.append("refine")
         return np.asarray(box, np.float64)
 
-    def search_window(self, image, K, obj_id):
+    def search_choice(self, image, K, obj_id):
         self.calls.append("search")
-        return np.array([300.0, 220.0, 40.0, 40.0]), self.search_scores.pop(0)
+        return Choice(np.array([300.0, 220.0, 40.0, 40.0]), self.search_scores.pop(0))
 
     def predict_frames(self, images, K, obj_id, boxes, methods, key, times=None,
                        searched=None):

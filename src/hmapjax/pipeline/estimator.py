@@ -36,6 +36,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +54,21 @@ BOX_TOL_MM = 0.01
 (mm): the values are copied from models_info.json, so they agree to rounding."""
 MODELS_INFO = "models_info.json"
 """A run folder's own copy of its objects' models_info (zoo runs ship one)."""
+
+
+class Choice(NamedTuple):
+    """The search's box the pipeline takes in one frame (Estimator.search_choice): its bbox
+    xywh and the search's score; where the choice ran stage 1 on its window on the way
+    (a verified choice among several candidates), that window's confidence
+    (search.window_confidence) and its heatmaps and map A at the back-end's size
+    (1,128,128,8), (1,3,3), which predict_frames then takes instead of running stage 1 on
+    the window again; else None."""
+
+    box: np.ndarray
+    score: float
+    confidence: float | None = None
+    heatmaps: jax.Array | None = None
+    A: jax.Array | None = None
 
 
 @dataclass
@@ -281,7 +297,12 @@ class Estimator:
     def search_window(self, image, K, obj_id: int):
         """The search's box (bbox xywh) and its score (search.present: the search's own
         call; the pipeline's is `presence`): `choose` of its candidates."""
-        return self.choose(image, K, obj_id, self.search(image, K, obj_id))
+        return self.search_choice(image, K, obj_id)[:2]
+
+    def search_choice(self, image, K, obj_id: int) -> Choice:
+        """`search_window` as a Choice (with the chosen window's stage-1 output where the
+        choice computed it)."""
+        return self._choose(image, K, obj_id, self.search(image, K, obj_id))
 
     def choose(self, image, K, obj_id: int, found: search.Detections):
         """The box (bbox xywh) and score of the search's candidates `found` that the
@@ -291,20 +312,20 @@ class Estimator:
         search's best."""
         return self._choose(image, K, obj_id, found)[:2]
 
-    def _choose(self, image, K, obj_id: int, found: search.Detections):
-        """`choose`'s (box, score) and stage 1's confidence on the box's window where it was
-        computed on the way (else None)."""
+    def _choose(self, image, K, obj_id: int, found: search.Detections) -> Choice:
         k = min(self.search_config.rerank, len(found.boxes))
         if k < 2 or not (self.search_config.verify and self.detects(obj_id)):
-            return (*found.best(), None)
+            box, score = found.best()
+            return Choice(np.asarray(box, np.float64), float(score))
         boxes = np.asarray(found.boxes[:self.search_config.rerank], np.float64)
         pad = np.concatenate([boxes, np.repeat(boxes[-1:], self.search_config.rerank - k, 0)])
         w, A = self.windows(image, K, obj_id, pad)  # one shape per config: one compile
-        hm, _ = self.heatmaps(obj_id, w, A, searched=True)
+        hm, A = self.heatmaps(obj_id, w, A, searched=True)
         conf = search.window_confidence(hm)[:k]
         p, _ = self.presence(obj_id, found.scores[:k], conf)
         i = int(np.argmax(p))
-        return np.asarray(boxes[i], np.float64), float(found.scores[i]), float(conf[i])
+        return Choice(boxes[i], float(found.scores[i]), float(conf[i]), hm[i:i + 1],
+                      A[i:i + 1])
 
     def presence(self, obj_id: int, scores, confidence):
         """The pipeline's absent call on search windows: (presence scores (W,), threshold)
@@ -321,7 +342,7 @@ class Estimator:
         """The search's box in a frame (bbox xywh; `search_window`), its score, its presence
         score and the threshold that must reach (`presence`: stage 1's confidence on the
         box's window, from the choice's batch where it ran one)."""
-        box, score, conf = self._choose(image, K, obj_id, self.search(image, K, obj_id))
+        box, score, conf, _, _ = self.search_choice(image, K, obj_id)
         if conf is None:  # not computed by the choice: stage 1 on the box's window
             w, A = self.windows(image, K, obj_id, [box])
             conf = search.window_confidence(self.heatmaps(obj_id, w, A, searched=True)[0])[0]
@@ -350,7 +371,7 @@ class Estimator:
         found = {}
         if todo:  # every object without a box in one search of the frame
             t0 = time.perf_counter()
-            found = {o: self.choose(image, K, o, d)
+            found = {o: self._choose(image, K, o, d)
                      for o, d in self.search_objects(image, K, todo).items()}
             times["search"] = 1e3 * (time.perf_counter() - t0)
         for obj_id in obj_ids:
@@ -366,8 +387,9 @@ class Estimator:
     def predict_frames(self, images, K, obj_id: int, boxes, methods, key,
                        times: dict | None = None, searched=None) -> dict:
         """One object in several frames of one camera, in one batch: boxes[i] the bbox
-        xywh of frame i (None: the search there, or searched[i], its (box, score) when the
-        caller has searched the frame already; valid is False where it calls the object
+        xywh of frame i (None: the search there, or searched[i] when the caller has
+        searched the frame already: its (box, score), or a Choice, whose heatmaps, where it
+        has them, stand for stage 1 on its window; valid is False where it calls the object
         absent). -> {method: {R (F,3,3), t (F,3), valid (F,), score (F,)}}; times (if
         given) gains each stage's ms ("search" too), summed over the frames."""
         times = {} if times is None else times
@@ -378,33 +400,31 @@ class Estimator:
             self.nets(obj_id, m)  # a CorrNet of another box: an error
             be.check_method(m, self.methods_for_object(obj_id))
         t0 = time.perf_counter()
-        found, scores = [], np.full(len(boxes), np.nan)
-        searched = searched or [None] * len(boxes)
+        F = len(boxes)
+        found, scores, hm, A = [], np.full(F, np.nan), [None] * F, [None] * F
+        searched = searched or [None] * F
         for i, (im, b, sr) in enumerate(zip(images, boxes, searched, strict=True)):
             if b is None:  # detection mode: the search's box and score
-                b, scores[i] = sr if sr is not None else self.search_window(im, K, obj_id)
+                sr = sr if sr is not None else self.search_choice(im, K, obj_id)
+                b, scores[i] = sr[0], sr[1]
+                if isinstance(sr, Choice) and sr.heatmaps is not None:
+                    hm[i], A[i] = sr.heatmaps, sr.A  # stage 1 ran on it in the choice
             found.append(b)
         if any(b is None and sr is None for b, sr in zip(boxes, searched, strict=True)):
             times["search"] = times.get("search", 0.0) + 1e3 * (time.perf_counter() - t0)
             t0 = time.perf_counter()
-        wins, As = [], []
-        for image, box in zip(images, found, strict=True):
-            w, A = self.windows(image, K, obj_id, [np.asarray(box, np.float64)])
-            wins.append(w)
-            As.append(A)
-        wins, As = jnp.concatenate(wins), jnp.concatenate(As)
         by_search = np.array([b is None for b in boxes])
-        hm, A = [], []
-        for s in (False, True):  # each source's windows through its net, in frame order
-            idx = np.flatnonzero(by_search == s)
-            if idx.size:
-                h, a = self.heatmaps(obj_id, wins[idx], As[idx], searched=s)
-                hm.append(h)
-                A.append(a)
-        order = np.argsort(np.concatenate([np.flatnonzero(~by_search),
-                                           np.flatnonzero(by_search)]), kind="stable")
-        hm = jax.block_until_ready(jnp.concatenate(hm)[order])
-        A = jnp.concatenate(A)[order]
+        for s in (False, True):  # each source's windows through its net, in one batch
+            idx = [i for i in range(F) if by_search[i] == s and hm[i] is None]
+            if idx:
+                w = [self.windows(images[i], K, obj_id, [np.asarray(found[i], np.float64)])
+                     for i in idx]
+                h, a = self.heatmaps(obj_id, jnp.concatenate([x[0] for x in w]),
+                                     jnp.concatenate([x[1] for x in w]), searched=s)
+                for j, i in enumerate(idx):
+                    hm[i], A[i] = h[j:j + 1], a[j:j + 1]
+        hm = jax.block_until_ready(jnp.concatenate(hm))
+        A = jnp.concatenate(A)
         present = np.ones(len(boxes), bool)  # an object called absent is not valid
         idx = np.flatnonzero(by_search)
         if idx.size:
@@ -412,7 +432,7 @@ class Estimator:
             present[idx] = p >= thr
         times["stage1"] = times.get("stage1", 0.0) + 1e3 * (time.perf_counter() - t0)
         corners = self.models_info[obj_id].corners
-        Ks = np.broadcast_to(K, (len(wins), 3, 3))
+        Ks = np.broadcast_to(K, (F, 3, 3))
         r = be.run_methods(key, hm, A, Ks, corners, methods, config=self.config, times=times,
                            **self.nets(obj_id))
         return {m: {"R": np.asarray(r[m]["R"]), "t": np.asarray(r[m]["t"]),

@@ -88,9 +88,10 @@ def track(est, frames, K, obj_id: int, points, config: TrackConfig = TrackConfig
             if not c["valid"][0] or c["score"][0] < config.min_score:
                 r, searched = None, True
         if r is None:  # (re-)detect: the search's box; not valid where it is called absent
-            box, score = est.search_window(image, K, obj_id)
+            choice = est.search_choice(image, K, obj_id)
+            box = choice.box
             r = est.predict_frames([image], K, obj_id, [None], methods, key,
-                                   searched=[(box, score)])
+                                   searched=[choice])
         c = r[config.method]
         prev = (c["R"][0], c["t"][0]) if c["valid"][0] else None
         ms.append(1e3 * (time.perf_counter() - t0))
