@@ -7,6 +7,8 @@ large costs 5-10 points of 2-D 5 px).
     python experiments/search_variants.py eval [--variants aspect] [--split val|test] [--passes 1]
         [--rerank 1 3]  # rows of each run at each SearchConfig.rerank
         [--data lmo-tiny-val]  # val: zoo.VAL_FRAMES frames, lmo-tiny's 60 among them
+    python experiments/search_variants.py eval --variants det6000 sharp128 det6000+sharp128
+        # a combination: one variant's detector and another's refiner in one run
     python experiments/search_variants.py export --variant aspect  # -> zoo/lmo-tiny/refiner/
 
 VARIANTS: refiners `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its
@@ -77,7 +79,37 @@ COMMAND = "python experiments/search_variants.py"
 
 
 def run_dir(work: Path, variant: str) -> Path:
-    return work / f"{variant}-run"
+    return work / f"{variant.replace('+', '-and-')}-run"
+
+
+def parts(name: str) -> list[str]:
+    """A combination's variants ('det6000+sharp128': a detector variant's and a refiner
+    variant's stage in one run), or [name]; each a VARIANTS key, one per stage."""
+    got = name.split("+")
+    if bad := [v for v in got if v not in VARIANTS]:
+        raise ValueError(f"variant {name!r}: {bad} not among {sorted(VARIANTS)}")
+    stages = [VARIANTS[v][0] for v in got]
+    if len(set(stages)) < len(stages):
+        raise ValueError(f"variant {name!r}: two variants of one stage ({stages})")
+    return got
+
+
+def combined(name: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN) -> Path:
+    """The run of a combination (`parts`): links to each part's trained stage and to the
+    zoo's others (links, so it is never older than its parts); a single variant's run is
+    its own."""
+    got = parts(name)
+    if len(got) == 1:
+        return run_dir(work, name)
+    own = {VARIANTS[v][0]: run_dir(work, v) for v in got}
+    run = run_dir(work, name)
+    run.mkdir(parents=True, exist_ok=True)
+    for stage in STAGES:
+        link = run / stage
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to((own.get(stage, zoo_run) / stage).resolve())
+    return run
 
 
 def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=print) -> Path:
@@ -147,6 +179,8 @@ def _label(run: Path, name: str) -> str:
     'det3000 (detector, 3000 steps)' for a detector variant."""
     from hmapjax import runs
 
+    if "+" in name:
+        return " + ".join(_label(run, v) for v in parts(name))
     if VARIANTS.get(name, ("refiner",))[0] == "detector":
         return f"{name} (detector, {runs.read_config(run / 'detector')['steps']} steps)"
     rc = runs.read_config(run / "refiner")["refiner"]
@@ -172,11 +206,12 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     info = bop.load_models_info(data / "models" / "models_info.json")
     trained = [v for v in VARIANTS if (run_dir(work, v) / VARIANTS[v][0]).is_dir()]
     variants = list(variants or trained)
-    if missing := sorted(set(variants) - set(trained)):
+    wanted = {v for name in variants for v in parts(name)}
+    if missing := sorted(wanted - set(trained)):
         raise SystemExit(f"{[str(run_dir(work, v)) for v in missing]}: not trained "
                          f"(python experiments/search_variants.py train --variant V)")
     runs = {_label(DEFAULT_RUN, "zoo"): DEFAULT_RUN,
-            **{_label(run_dir(work, v), v): run_dir(work, v) for v in variants}}
+            **{_label(combined(v, work), v): combined(v, work) for v in variants}}
     res = {}
     for name, run in runs.items():
         est = Estimator.from_run(run, models_info=info)
@@ -244,13 +279,14 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         ax.bar(x + (i - 0.5) * 0.4, [100 * r[f"{m}_proj2d_5px"] for r in rows], 0.4,
                label=f"{LABELS[m]} 2-D 5 px")
     ax.set_xticks(x, [r["windows"] for r in rows], fontsize=7, rotation=15)
-    refiners = all(VARIANTS[v][0] == "refiner" for v in variants)
+    refiners = all(VARIANTS[v][0] == "refiner" for name in variants for v in parts(name))
     what = "Box refiners" if refiners else "The search's stages"
     ax.set(ylabel="instances passing (%)", title=f"{what}, {data_name} {split}")
     ax.legend()
     fig.tight_layout()
     tag = set_tag(split, data_name)
-    return write(f"{'refiner' if refiners else 'search'}_{'_'.join(variants)}_{tag}",
+    files = "_".join(v.replace("+", "-and-") for v in variants)
+    return write(f"{'refiner' if refiners else 'search'}_{files}_{tag}",
                  f"{what}: {', '.join(variants)} beside the zoo's, {data_name} {split}",
                  f"{COMMAND} eval --variants {' '.join(variants)}"
                  + ("" if split == "val" else f" --split {split}")
@@ -267,8 +303,9 @@ def main(argv=None) -> int:
     ap.add_argument("cmd", choices=("train", "eval", "export"))
     ap.add_argument("--split", default="val", choices=("val", "test"))
     ap.add_argument("--variant", choices=tuple(VARIANTS), help="train / export: which")
-    ap.add_argument("--variants", nargs="+", choices=tuple(VARIANTS),
-                    help="eval: the variants beside the zoo's (default: every trained one)")
+    ap.add_argument("--variants", nargs="+",
+                    help="eval: the variants beside the zoo's (default: every trained one), "
+                         "or combinations of a detector's and a refiner's: det6000+sharp128")
     ap.add_argument("--passes", nargs="+", type=int, default=list(PASSES),
                     help="eval: the refiner's passes in each run's rows")
     ap.add_argument("--rerank", nargs="+", type=int, default=list(RERANK),
@@ -276,6 +313,11 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="lmo-tiny", choices=VAL_SETS,
                     help="eval: the dataset whose split is scored (lmo-tiny-val: val only)")
     args = ap.parse_args(argv)
+    for name in args.variants or ():
+        try:
+            parts(name)
+        except ValueError as e:
+            ap.error(f"--variants: {e}")
     if args.data != "lmo-tiny" and args.split != "val":
         ap.error("--data lmo-tiny-val has a val split only (its test is one frame)")
     made = {"train": train, "export": export}

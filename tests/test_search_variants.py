@@ -3,6 +3,8 @@ that stage trained with the variant's recipe and its section's overrides."""
 
 import json
 
+import pytest
+
 from experiment_module import load
 
 
@@ -64,3 +66,27 @@ def test_a_plain_eval_scores_the_pipelines_own_choice_among_candidates():
 
     sv = load("search_variants")
     assert sv.RERANK == (SearchConfig().rerank,)
+
+
+def test_a_combination_runs_one_variants_detector_with_anothers_refiner(tmp_path):
+    zoo, work = tmp_path / "zoo", tmp_path / "work"
+    sv = _zoo(zoo)
+    for v, stage in (("det6000", "detector"), ("sharp128", "refiner")):
+        (sv.run_dir(work, v) / stage).mkdir(parents=True)
+        (sv.run_dir(work, v) / stage / "marker").write_text(v)
+    run = sv.combined("det6000+sharp128", work=work, zoo_run=zoo)
+    assert run == work / "det6000-and-sharp128-run"
+    assert {p.name for p in run.iterdir()} == set(sv.STAGES)
+    assert (run / "detector" / "marker").read_text() == "det6000"
+    assert (run / "refiner" / "marker").read_text() == "sharp128"
+    assert (run / "grouping" / "obj_000001" / "marker").read_text() == "grouping"
+    (sv.run_dir(work, "sharp128") / "refiner" / "marker").write_text("retrained")
+    assert (sv.combined("det6000+sharp128", work=work, zoo_run=zoo) / "refiner" /
+            "marker").read_text() == "retrained"  # links: never older than its parts
+    assert sv.combined("det6000", work=work, zoo_run=zoo) == sv.run_dir(work, "det6000")
+    for bad, says in (("det3000+det6000", "two variants of one stage"),
+                      ("det6000+blur", "'blur'")):
+        with pytest.raises(ValueError, match=says):
+            sv.parts(bad)
+    with pytest.raises(SystemExit):  # the CLI names the bad variant before any work
+        sv.main(["eval", "--variants", "det6000+blur"])
