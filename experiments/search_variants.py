@@ -76,6 +76,11 @@ zoo's detector since session 22); `det6000`: the same, 6000 steps (det3000's val
 still rising at its last step; started in session 22, not yet measured: `train` resumes
 it)."""
 COMMAND = "python experiments/search_variants.py"
+CACHE = "eval-cache"
+"""WORK/eval-cache/: each evaluated row's per-instance scores, in a pickle named by a hash
+of all it depends on (`row_key`), so an eval that shares rows with an earlier one (the
+zoo's, a variant's at another --rerank) reads them instead of running them again, and a
+killed eval resumes at its first unfinished row."""
 
 
 def run_dir(work: Path, variant: str) -> Path:
@@ -140,6 +145,47 @@ def export(variant: str, work: Path = WORK, dest: Path = DEFAULT_RUN, log=print)
 
     return zoo.add_stage(dest, run_dir(work, variant) / stage, stage, extra, log,
                          relative_to=REPO)
+
+
+def row_key(est, run: Path, data: Path, split: str, mode: str) -> str:
+    """A hash of what one row's scores depend on: the code (src/ and experiments/: their
+    trees at git HEAD and the diff from it; a commit elsewhere leaves it), every file of the run's stages (path, size, mtime; links
+    followed), the estimator's search and back-end configs, the data, split and mode."""
+    import hashlib
+    import subprocess
+
+    h = hashlib.sha256()
+    for cmd in (["git", "rev-parse", "HEAD:src", "HEAD:experiments"],
+                ["git", "diff", "HEAD", "--", "src", "experiments"]):
+        h.update(subprocess.run(cmd, cwd=REPO, capture_output=True).stdout)
+    for stage in STAGES:
+        root = (run / stage).resolve()
+        files = sorted(root.rglob("*")) if root.is_dir() else [root] if root.exists() else []
+        for f in files:
+            if f.is_file():
+                st = f.stat()
+                h.update(f"{f.relative_to(root.parent)} {st.st_size} {st.st_mtime_ns}".encode())
+    h.update(repr((est.search_config, est.config, str(data.resolve()), split, mode)).encode())
+    return h.hexdigest()[:20]
+
+
+def cached_scores(est, run: Path, data: Path, split: str, mode: str, work: Path = WORK,
+                  log=print) -> dict:
+    """`scores`, read from WORK/CACHE when this row (`row_key`) was evaluated before."""
+    import pickle
+
+    path = work / CACHE / f"{row_key(est, run, data, split, mode)}.pkl"
+    if path.is_file():
+        log(f"{path}: this row's scores, evaluated before")
+        with path.open("rb") as f:
+            return pickle.load(f)
+    out = scores(est, run, data, split, mode)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".partial")
+    with tmp.open("wb") as f:
+        pickle.dump(out, f)
+    tmp.replace(path)  # whole or absent
+    return out
 
 
 def scores(est, run: Path, data: Path, split: str, mode: str) -> dict:
@@ -216,15 +262,16 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
     for name, run in runs.items():
         est = Estimator.from_run(run, models_info=info)
         if name.startswith("zoo"):
-            res["GT boxes (oracle)"] = scores(est, run, data, split, "oracle")
+            res["GT boxes (oracle)"] = cached_scores(est, run, data, split, "oracle", work,
+                                                     log)
         for k in passes:
             for r in rerank:
                 est = dataclasses.replace(est, search_config=dataclasses.replace(
                     est.search_config, refine=k, rerank=r))
                 chosen = "" if tuple(rerank) == RERANK else \
                     (", the detector's best" if r == 1 else f", best of {r} by presence")
-                res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = scores(
-                    est, run, data, split, "search")
+                res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = cached_scores(
+                    est, run, data, split, "search", work, log)
     base = next(k for k in res if k.startswith("zoo"))
     head = ["windows", "recall (>= 50% visible)", "centre error / side (10/50/90%)",
             "size ratio (10/50/90%)", "aspect ratio (10/50/90%)"] + [

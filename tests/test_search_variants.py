@@ -2,7 +2,9 @@
 that stage trained with the variant's recipe and its section's overrides."""
 
 import json
+from functools import partial
 
+import numpy as np
 import pytest
 
 from experiment_module import load
@@ -90,3 +92,40 @@ def test_a_combination_runs_one_variants_detector_with_anothers_refiner(tmp_path
             sv.parts(bad)
     with pytest.raises(SystemExit):  # the CLI names the bad variant before any work
         sv.main(["eval", "--variants", "det6000+blur"])
+
+
+def test_an_evaluated_row_is_read_back_until_what_it_depends_on_changes(tmp_path,
+                                                                       monkeypatch):
+    import dataclasses
+    import os
+    from types import SimpleNamespace
+
+    from hmapjax.pipeline.search import SearchConfig
+
+    zoo, work, data = tmp_path / "zoo", tmp_path / "work", tmp_path / "data"
+    sv = _zoo(zoo)
+    data.mkdir()
+    calls = []
+
+    def scores(est, run, data, split, mode):
+        calls.append((run, split, mode))
+        return {"iou": np.arange(3.0) + len(calls)}
+
+    monkeypatch.setattr(sv, "scores", scores)
+    est = SimpleNamespace(search_config=SearchConfig(), config={"radius": 2})
+    row = partial(sv.cached_scores, run=zoo, data=data, split="val", work=work,
+                  log=lambda *a: None)
+    first = row(est, mode="search")
+    np.testing.assert_array_equal(row(est, mode="search")["iou"], first["iou"])
+    assert len(calls) == 1  # read back, not evaluated again
+    row(est, mode="oracle")
+    other = SimpleNamespace(search_config=dataclasses.replace(SearchConfig(), rerank=1),
+                            config=est.config)
+    row(other, mode="search")
+    assert len(calls) == 3  # another mode, another choice: rows of their own
+    marker = zoo / "refiner" / "obj_000001" / "marker"
+    marker.write_text("retrained")
+    os.utime(marker, ns=(1, 1))
+    assert row(est, mode="search")["iou"][0] == 4.0 and len(calls) == 4  # a stage changed
+    assert len(list((work / sv.CACHE).glob("*.pkl"))) == 4
+    assert not list((work / sv.CACHE).glob("*.partial"))
