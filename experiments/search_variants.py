@@ -149,8 +149,9 @@ def export(variant: str, work: Path = WORK, dest: Path = DEFAULT_RUN, log=print)
 
 def row_key(est, run: Path, data: Path, split: str, mode: str) -> str:
     """A hash of what one row's scores depend on: the code (src/ and experiments/: their
-    trees at git HEAD and the diff from it; a commit elsewhere leaves it), every file of the run's stages (path, size, mtime; links
-    followed), the estimator's search and back-end configs, the data, split and mode."""
+    trees at git HEAD and the diff from it; a commit elsewhere leaves it), every file of
+    the run's stages (path, size, mtime; links followed), the estimator's search and
+    back-end configs, the data, split and mode."""
     import hashlib
     import subprocess
 
