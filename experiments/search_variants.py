@@ -14,8 +14,10 @@ large costs 5-10 points of 2-D 5 px).
 VARIANTS: refiners `sharp` (experiments/refiner.py:sharp, 96 px windows), `sharp128` (its
 128-wide dense layer) and `aspect` (refiner.py:aspect: `fast` that also sets the box's
 aspect ratio); detector `det3000` (experiments/detector.py:fast trained 3000 steps, twice
-the zoo's 1500: its val recall still rose by 2.3 points from step 1000 to 1500).
-train: the variant on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent)
+the zoo's 1500: its val recall still rose by 2.3 points from step 1000 to 1500), `det6000`
+and `detpbr` (det3000's recipe on five times the train_pbr frames).
+train: the variant on the zoo's lmo-tiny (experiments/zoo.py's data, made when absent;
+TRAIN_DATA: another of zoo.dataset's)
 into WORK/<variant>-run/<stage>; the run folder gets copies of every other zoo stage, so
 it is the zoo run with that one stage replaced.
 eval: detection mode (the run's detector, then PASSES passes of its refiner: the zoo's and
@@ -66,15 +68,18 @@ VARIANTS = {"sharp": ("refiner", "refiner.py:sharp", []),
             "sharp128": ("refiner", "refiner.py:sharp", ["--config.refiner.hidden=128"]),
             "aspect": ("refiner", "refiner.py:aspect", []),
             "det3000": ("detector", "detector.py:fast", ["--config.steps=3000"]),
-            "det6000": ("detector", "detector.py:fast", ["--config.steps=6000"])}
+            "det6000": ("detector", "detector.py:fast", ["--config.steps=6000"]),
+            "detpbr": ("detector", "detector.py:fast", ["--config.steps=3000"])}
 """variant: (stage, recipe, overrides). `sharp` (96 px windows, a 64-wide dense layer:
 ~190 k parameters) and beside it `sharp128` (fast's 128-wide dense layer: ~340 k; exported,
 it would take the zoo ~0.1 MB over its 20 MB budget, tests/test_zoo.py); `aspect`: fast's
 net and windows with a fourth output, the aspect ratio (180 k parameters); `det3000`: the
 zoo's detector recipe and net, 3000 steps (its warm-up and cosine over the 3000; the
 zoo's detector since session 22); `det6000`: the same, 6000 steps (det3000's val recall was
-still rising at its last step; started in session 22, not yet measured: `train` resumes
-it)."""
+still rising at its last step); `detpbr`: det3000's recipe on lmo-tiny-pbr's 1000
+train_pbr frames (zoo.DETECTOR_PBR_FRAMES) instead of the zoo's 200 (TRAIN_DATA)."""
+TRAIN_DATA = {"detpbr": "lmo-tiny-pbr"}
+"""The dataset a variant trains on where not the zoo's lmo-tiny (zoo.dataset)."""
 COMMAND = "python experiments/search_variants.py"
 CACHE = "eval-cache"
 """WORK/eval-cache/: each evaluated row's per-instance scores, in a pickle named by a hash
@@ -121,7 +126,7 @@ def train(variant: str, work: Path = WORK, zoo_run: Path = DEFAULT_RUN, log=prin
     """WORK/<variant>-run: the zoo's other stages (copied) and <stage>/, the variant's."""
     from demo import _train
 
-    data = dataset("lmo-tiny", work)
+    data = dataset(TRAIN_DATA.get(variant, "lmo-tiny"), work)
     stage, recipe, extra = VARIANTS[variant]
     run = copy_stages(zoo_run, run_dir(work, variant), [s for s in STAGES if s != stage])
     over = [f"--config.{stage}.dataset={data}", f"--config.{stage}.obj_ids={tuple(OBJ_IDS)}",

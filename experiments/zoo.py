@@ -57,6 +57,13 @@ no train_pbr (nothing trains or is scored on them)."""
 PBR_FRAMES = 200
 """train_pbr frames of the zoo's lmo-tiny, the detector's training frames (every object
 annotated, ~1.2 s each to render on 2 cores: ~4 min)."""
+DETECTOR_PBR_FRAMES = 1000
+"""lmo-tiny-pbr's train_pbr frames, five times the zoo's lmo-tiny's PBR_FRAMES, for a
+detector variant (experiments/search_variants.py `detpbr`): the zoo's detector has seen
+200 layouts, so more steps on them (det3000, det6000) are bounded by what 200 frames show.
+Its first 200 are lmo-tiny's own (the train_pbr scene keeps its place in the plan); train
+and val as lmo-tiny's (the sprites' boxes and the detector's own val score), one test
+frame."""
 PG_STEPS = 2000
 """2.5x the demo's 800 (PG-2-512+D at ~20 steps/s on the 2 cores: ~2 min). Chosen on the
 merged val caches of the five objects (1977 channels; FPS per 100 channels, max 40.5):
@@ -79,8 +86,8 @@ HARDWARE = ("the 2-core development CPU (jax CPU, float32), two trainings at a t
 
 
 def dataset(work: Path, name: str, log=print) -> Path:
-    """WORK/<name> (lmo-tiny, lmo-tiny-val or lm-tiny), synthesized when absent or
-    unfinished."""
+    """WORK/<name> (lmo-tiny, lmo-tiny-val, lmo-tiny-pbr or lm-tiny), synthesized when
+    absent or unfinished."""
     from hmapjax.synth.presets import with_frames
     from hmapjax.synth.scenes import synthesize
 
@@ -88,10 +95,13 @@ def dataset(work: Path, name: str, log=print) -> Path:
         preset = with_frames(demo_preset(), pbr=PBR_FRAMES)
     elif name == "lmo-tiny-val":
         preset = with_frames(demo_preset(), train=1, test=1, val=VAL_FRAMES, pbr=0)
+    elif name == "lmo-tiny-pbr":
+        preset = with_frames(demo_preset(), test=1, pbr=DETECTOR_PBR_FRAMES)
     elif name == "lm-tiny":
         preset = with_frames("lm-tiny", **LM_FRAMES)
     else:
-        raise ValueError(f"unknown dataset {name!r}: lmo-tiny, lmo-tiny-val or lm-tiny")
+        raise ValueError(f"unknown dataset {name!r}: lmo-tiny, lmo-tiny-val, lmo-tiny-pbr "
+                         "or lm-tiny")
     log(f"data: {name} -> {work / name}")
     return synthesize(work / name, preset, seed=0)
 

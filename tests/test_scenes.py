@@ -292,6 +292,10 @@ def test_more_val_frames_keep_the_val_scenes_place_in_the_plan():
     a, b = scenes._scene_plan(p, [1, 2, 3]), scenes._scene_plan(big, [1, 2, 3])
     (i,) = [k for k, x in enumerate(a) if x[0] == "val"]
     assert b[i] == ("val", a[i][1], None, 360) and len(b) == len(a) - 1
+    # lmo-tiny-pbr: one test frame and 1000 train_pbr frames; every scene keeps its place
+    pbr = scenes._scene_plan(with_frames(p, test=1, pbr=1000), [1, 2, 3])
+    assert [x[:3] for x in pbr] == [x[:3] for x in a]
+    assert pbr[-1] == ("train_pbr", PBR_SCENE_ID, None, 1000)
 
 
 @pytest.mark.slow

@@ -129,3 +129,22 @@ def test_an_evaluated_row_is_read_back_until_what_it_depends_on_changes(tmp_path
     assert row(est, mode="search")["iou"][0] == 4.0 and len(calls) == 4  # a stage changed
     assert len(list((work / sv.CACHE).glob("*.pkl"))) == 4
     assert not list((work / sv.CACHE).glob("*.partial"))
+
+
+def test_detpbr_trains_det3000s_recipe_on_five_times_the_train_pbr_frames(tmp_path,
+                                                                          monkeypatch):
+    zoo, work = tmp_path / "zoo", tmp_path / "work"
+    sv = _zoo(zoo)
+    import demo
+    import zoo as zoo_runs
+
+    calls, asked = [], []
+    monkeypatch.setattr(demo, "_train", lambda spec, over, wd, log: calls.append((spec, over)))
+    monkeypatch.setattr(sv, "dataset", lambda name, w: asked.append(name) or tmp_path / name)
+    sv.train("detpbr", work=work, zoo_run=zoo, log=lambda *a: None)
+    assert asked == ["lmo-tiny-pbr"]
+    ((spec, over),) = calls
+    assert spec == "detector.py:fast" and over == [
+        f"--config.detector.dataset={tmp_path / 'lmo-tiny-pbr'}",
+        "--config.detector.obj_ids=(1, 2, 3, 4, 5)", "--config.steps=3000"]
+    assert zoo_runs.DETECTOR_PBR_FRAMES == 5 * zoo_runs.PBR_FRAMES
