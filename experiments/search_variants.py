@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -153,24 +154,29 @@ def export(variant: str, work: Path = WORK, dest: Path = DEFAULT_RUN, log=print)
 
 
 def row_key(est, run: Path, data: Path, split: str, mode: str) -> str:
-    """A hash of what one row's scores depend on: the code (src/ and experiments/: their
-    trees at git HEAD and the diff from it; a commit elsewhere leaves it), every file of
-    the run's stages (path, size, mtime; links followed), the estimator's search and
-    back-end configs, the data, split and mode."""
+    """A hash of what one row's scores depend on: the code (the contents of every .py file
+    of the imported hmapjax package and of experiments/, tracked or not), every file of the
+    run's stages and the data's json files (path, size, mtime; links followed), the
+    estimator's search and back-end configs, the split and the mode."""
     import hashlib
-    import subprocess
+
+    import hmapjax
 
     h = hashlib.sha256()
-    for cmd in (["git", "rev-parse", "HEAD:src", "HEAD:experiments"],
-                ["git", "diff", "HEAD", "--", "src", "experiments"]):
-        h.update(subprocess.run(cmd, cwd=REPO, capture_output=True).stdout)
-    for stage in STAGES:
-        root = (run / stage).resolve()
-        files = sorted(root.rglob("*")) if root.is_dir() else [root] if root.exists() else []
+    for root in (Path(hmapjax.__file__).resolve().parent, REPO / "experiments"):
+        for f in sorted(root.rglob("*.py")):
+            h.update(f"{f.relative_to(root)}".encode() + f.read_bytes())
+
+    def stamp(root: Path, pattern: str = "*"):
+        files = sorted(root.rglob(pattern)) if root.is_dir() else [root] if root.exists() else []
         for f in files:
             if f.is_file():
                 st = f.stat()
                 h.update(f"{f.relative_to(root.parent)} {st.st_size} {st.st_mtime_ns}".encode())
+
+    for stage in STAGES:
+        stamp((run / stage).resolve())
+    stamp(data.resolve(), "*.json")
     h.update(repr((est.search_config, est.config, str(data.resolve()), split, mode)).encode())
     return h.hexdigest()[:20]
 
@@ -187,7 +193,7 @@ def cached_scores(est, run: Path, data: Path, split: str, mode: str, work: Path 
             return pickle.load(f)
     out = scores(est, run, data, split, mode)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".partial")
+    tmp = path.with_suffix(f".{os.getpid()}.partial")  # two evals of one row: no clash
     with tmp.open("wb") as f:
         pickle.dump(out, f)
     tmp.replace(path)  # whole or absent

@@ -5,6 +5,7 @@ detector task's batches."""
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -481,3 +482,15 @@ def test_predict_takes_stage_1_of_the_chosen_window_from_the_choice(lmo_tiny, zo
     np.testing.assert_allclose(out[2]["deephmap"]["t"], again["t"][0], rtol=1e-4, atol=1e-2)
     np.testing.assert_allclose(out[2]["deephmap"]["R"], again["R"][0], atol=1e-4)
     assert out[2]["deephmap"]["valid"] == bool(again["valid"][0])
+    # frames of three kinds in one call: a Choice with heatmaps, a GT box (stage1/, not the
+    # search's net) in another image, a (box, score); against the same frames with stage 1
+    # run on every window (a window's random key is its place in the batch: the same)
+    sdir2, im2, _, g2 = [x for x in bop.iter_instances(lmo_tiny, "val", 2, 0.5)][1]
+    rgb2, box2 = bop.load_image(sdir2, im2.im_id), np.asarray(g2.info.bbox_obj, np.float64)
+    run = partial(est.predict_frames, [rgb, rgb2, rgb], K, 2, [None, box2, None], ["deephmap"],
+                  jax.random.PRNGKey(0))
+    mixed = run(searched=[c, None, (c.box, c.score)])["deephmap"]
+    ref = run(searched=[(c.box, c.score), None, (c.box, c.score)])["deephmap"]
+    np.testing.assert_allclose(mixed["t"], ref["t"], rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(mixed["R"], ref["R"], atol=1e-4)
+    assert np.abs(mixed["t"][0] - mixed["t"][1]).max() > 20.0  # a swap would show

@@ -127,7 +127,9 @@ def test_an_evaluated_row_is_read_back_until_what_it_depends_on_changes(tmp_path
     marker.write_text("retrained")
     os.utime(marker, ns=(1, 1))
     assert row(est, mode="search")["iou"][0] == 4.0 and len(calls) == 4  # a stage changed
-    assert len(list((work / sv.CACHE).glob("*.pkl"))) == 4
+    (data / "scene_gt.json").write_text("{}")  # the data rebuilt in place
+    assert row(est, mode="search")["iou"][0] == 5.0 and len(calls) == 5
+    assert len(list((work / sv.CACHE).glob("*.pkl"))) == 5
     assert not list((work / sv.CACHE).glob("*.partial"))
 
 
