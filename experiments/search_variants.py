@@ -61,6 +61,9 @@ STAGES = ("stage1", "stage1_search", "grouping", "corrnet", "corrnet_nocc", "det
 """A zoo run's stages (and its models_info): a variant's run copies all but its own."""
 PASSES = (1, 2)
 """Refinement passes tried per refiner (SearchConfig.refine)."""
+RECENTRE = (True,)
+"""Whether the pipeline re-centres its chosen box on stage 1's peaks, per run's rows
+(SearchConfig.recentre, the shipped True unless --recentre says)."""
 RERANK = (3,)
 """The pipeline's choice among the detector's first candidates tried per run
 (SearchConfig.rerank, the shipped 3 unless --rerank says; 1: the detector's best;
@@ -91,6 +94,24 @@ killed eval resumes at its first unfinished row."""
 
 def run_dir(work: Path, variant: str) -> Path:
     return work / f"{variant.replace('+', '-and-')}-run"
+
+
+def progress(work: Path, variant: str) -> tuple[int | None, int | None]:
+    """(its newest saved step, its config's steps) of the variant's stage; (None, None)
+    when it has not started."""
+    from hmapjax import runs
+
+    wd = run_dir(work, variant) / VARIANTS[variant][0]
+    if not runs.is_stage(wd):
+        return None, None
+    return runs.latest_step(wd), int(runs.read_config(wd)["steps"])
+
+
+def finished(work: Path, variant: str) -> bool:
+    """The variant's stage has saved its last step (a killed training is not finished:
+    `train` resumes it)."""
+    step, steps = progress(work, variant)
+    return step is not None and step >= steps
 
 
 def parts(name: str) -> list[str]:
@@ -247,10 +268,10 @@ def _label(run: Path, name: str) -> str:
 
 def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = OUT,
              log=print, passes=PASSES, data_name: str = "lmo-tiny",
-             rerank=RERANK) -> Path:
-    """The table of the module docstring for `variants` (default: every trained one), each
-    run's refiner at each of `passes` and the pipeline's choice at each of `rerank`, on
-    data_name's split (zoo_eval.VAL_SETS)."""
+             rerank=RERANK, recentre=RECENTRE) -> Path:
+    """The table of the module docstring for `variants` (default: every finished one), each
+    run's refiner at each of `passes`, the pipeline's choice at each of `rerank` and with
+    and without `recentre` as asked, on data_name's split (zoo_eval.VAL_SETS)."""
     import matplotlib.pyplot as plt
     from detection import box_errors
 
@@ -262,12 +283,14 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         raise ValueError(f"--rerank {min(rerank)}: at least 1 (1: the detector's best)")
     data = dataset(data_name)
     info = bop.load_models_info(data / "models" / "models_info.json")
-    trained = [v for v in VARIANTS if (run_dir(work, v) / VARIANTS[v][0]).is_dir()]
-    variants = list(variants or trained)
+    trained = [v for v in VARIANTS if finished(work, v)]
+    variants = list(trained if variants is None else variants)
     wanted = {v for name in variants for v in parts(name)}
     if missing := sorted(wanted - set(trained)):
-        raise SystemExit(f"{[str(run_dir(work, v)) for v in missing]}: not trained "
-                         f"(python experiments/search_variants.py train --variant V)")
+        raise SystemExit("; ".join(
+            f"{run_dir(work, v)}: not trained to its end (step {progress(work, v)[0]} of "
+            f"{progress(work, v)[1]}; python experiments/search_variants.py train --variant {v})"
+            for v in missing))
     runs = {_label(DEFAULT_RUN, "zoo"): DEFAULT_RUN,
             **{_label(combined(v, work), v): combined(v, work) for v in variants}}
     res = {}
@@ -278,12 +301,15 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
                                                      log)
         for k in passes:
             for r in rerank:
-                est = dataclasses.replace(est, search_config=dataclasses.replace(
-                    est.search_config, refine=k, rerank=r))
-                chosen = "" if tuple(rerank) == RERANK else \
-                    (", the detector's best" if r == 1 else f", best of {r} by presence")
-                res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = cached_scores(
-                    est, run, data, split, "search", work, log)
+                for c in recentre:
+                    est = dataclasses.replace(est, search_config=dataclasses.replace(
+                        est.search_config, refine=k, rerank=r, recentre=c))
+                    chosen = "" if tuple(rerank) == RERANK else \
+                        (", the detector's best" if r == 1 else f", best of {r} by presence")
+                    chosen += "" if tuple(recentre) == RECENTRE else \
+                        (", re-centred" if c else ", not re-centred")
+                    res[f"{name}, {k} pass{'es' if k > 1 else ''}{chosen}"] = cached_scores(
+                        est, run, data, split, "search", work, log)
     base = next(k for k in res if k.startswith("zoo"))
     head = ["windows", "recall (>= 50% visible)", "centre error / side (10/50/90%)",
             "size ratio (10/50/90%)", "aspect ratio (10/50/90%)"] + [
@@ -338,22 +364,26 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
         ax.bar(x + (i - 0.5) * 0.4, [100 * r[f"{m}_proj2d_5px"] for r in rows], 0.4,
                label=f"{LABELS[m]} 2-D 5 px")
     ax.set_xticks(x, [r["windows"] for r in rows], fontsize=7, rotation=15)
-    refiners = all(VARIANTS[v][0] == "refiner" for name in variants for v in parts(name))
+    refiners = bool(variants) and all(VARIANTS[v][0] == "refiner" for name in variants
+                                      for v in parts(name))
     what = "Box refiners" if refiners else "The search's stages"
     ax.set(ylabel="instances passing (%)", title=f"{what}, {data_name} {split}")
     ax.legend()
     fig.tight_layout()
     tag = set_tag(split, data_name)
-    files = "_".join(v.replace("+", "-and-") for v in variants)
+    files = "_".join(v.replace("+", "-and-") for v in variants) or "zoo"
+    title = f"{', '.join(variants)} beside the zoo's" if variants else "the zoo's"
     return write(f"{'refiner' if refiners else 'search'}_{files}_{tag}",
-                 f"{what}: {', '.join(variants)} beside the zoo's, {data_name} {split}",
-                 f"{COMMAND} eval --variants {' '.join(variants)}"
+                 f"{what}: {title}, {data_name} {split}",
+                 f"{COMMAND} eval --variants {' '.join(variants)}".rstrip()
                  + ("" if split == "val" else f" --split {split}")
                  + ("" if data_name == "lmo-tiny" else f" --data {data_name}")
                  + ("" if tuple(passes) == PASSES else
                     f" --passes {' '.join(map(str, passes))}")
                  + ("" if tuple(rerank) == RERANK else
-                    f" --rerank {' '.join(map(str, rerank))}"),
+                    f" --rerank {' '.join(map(str, rerank))}")
+                 + ("" if tuple(recentre) == RECENTRE else
+                    f" --recentre {' '.join(str(int(c)) for c in recentre)}"),
                  "\n".join(lines), notes, rows, fig, out, log=log)
 
 
@@ -362,13 +392,17 @@ def main(argv=None) -> int:
     ap.add_argument("cmd", choices=("train", "eval", "export"))
     ap.add_argument("--split", default="val", choices=("val", "test"))
     ap.add_argument("--variant", choices=tuple(VARIANTS), help="train / export: which")
-    ap.add_argument("--variants", nargs="+",
-                    help="eval: the variants beside the zoo's (default: every trained one), "
-                         "or combinations of a detector's and a refiner's: det6000+sharp128")
+    ap.add_argument("--variants", nargs="*",
+                    help="eval: the variants beside the zoo's (default: every one trained to "
+                         "its end; none: the zoo's rows alone), or combinations of a "
+                         "detector's and a refiner's: det6000+sharp128")
     ap.add_argument("--passes", nargs="+", type=int, default=list(PASSES),
                     help="eval: the refiner's passes in each run's rows")
     ap.add_argument("--rerank", nargs="+", type=int, default=list(RERANK),
                     help="eval: the candidates the pipeline chooses among in each run's rows")
+    ap.add_argument("--recentre", nargs="+", type=int, choices=(0, 1),
+                    default=[int(c) for c in RECENTRE],
+                    help="eval: rows with (1) and without (0) the chosen box re-centred")
     ap.add_argument("--data", default="lmo-tiny", choices=VAL_SETS,
                     help="eval: the dataset whose split is scored (lmo-tiny-val: val only)")
     args = ap.parse_args(argv)
@@ -386,7 +420,7 @@ def main(argv=None) -> int:
         print(f"wrote {made[args.cmd](args.variant)}")
     else:
         evaluate(args.split, args.variants, passes=tuple(args.passes), data_name=args.data,
-                 rerank=tuple(args.rerank))
+                 rerank=tuple(args.rerank), recentre=tuple(bool(c) for c in args.recentre))
     return 0
 
 if __name__ == "__main__":

@@ -68,6 +68,27 @@ def test_a_plain_eval_scores_the_pipelines_own_choice_among_candidates():
 
     sv = load("search_variants")
     assert sv.RERANK == (SearchConfig().rerank,)
+    assert sv.RECENTRE == (SearchConfig().recentre,)
+
+
+def test_only_a_variant_trained_to_its_end_is_evaluated(tmp_path):
+    # a killed training (its newest checkpoint short of its config's steps) is not a
+    # variant's result: not among the default rows, and named with its step when asked for
+    import json
+
+    sv = load("search_variants")
+    work = tmp_path / "work"
+    wd = sv.run_dir(work, "det6000") / "detector"
+    (wd / "checkpoints" / "3000").mkdir(parents=True)
+    (wd / "checkpoints" / "3500.orbax-checkpoint-tmp-1").mkdir()  # a save cut short
+    (wd / "config.json").write_text(json.dumps({"task": "detector", "steps": 6000}))
+    assert sv.progress(work, "det6000") == (3000, 6000)
+    assert sv.progress(work, "det3000") == (None, None)
+    assert not sv.finished(work, "det6000") and not sv.finished(work, "det3000")
+    with pytest.raises(SystemExit, match="step 3000 of 6000"):
+        sv.evaluate("val", ["det6000"], work=work, out=tmp_path / "out")
+    (wd / "checkpoints" / "6000").mkdir()
+    assert sv.finished(work, "det6000")
 
 
 def test_a_combination_runs_one_variants_detector_with_anothers_refiner(tmp_path):
