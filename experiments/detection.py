@@ -171,6 +171,8 @@ def _searcher(est) -> str:
     if k > 1 and est.search_config.verify:
         out += (f", of its first {k} candidates the one with the highest presence score "
                 "(Estimator.choose)")
+    if est.search_config.recentre:
+        out += ", re-centred on stage 1's peaks on its window (Estimator.recentre)"
     return out
 
 

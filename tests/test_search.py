@@ -132,6 +132,23 @@ def test_presence_is_the_geometric_mean_of_the_search_score_and_stage1s_peaks():
         assert thr == cfg.absent_threshold == 0.46
 
 
+def test_peak_centre_is_the_mean_of_the_peaks_mapped_back_to_the_image():
+    # two windows with one hot pixel per channel at known window px; A: scale s and shift
+    # (window px = s * image px + d), so image px = (window px - d) / s, written out here
+    rng = np.random.default_rng(0)
+    hm = np.zeros((2, 16, 16, 8), np.float32)
+    uv = rng.integers(0, 16, (2, 8, 2))
+    for w in range(2):
+        for c in range(8):
+            hm[w, uv[w, c, 1], uv[w, c, 0], c] = 1.0 + c  # row v, column u
+    s, d = np.array([0.5, 2.0]), np.array([[3.0, -4.0], [-10.0, 7.5]])
+    A = np.zeros((2, 3, 3))
+    A[:, 0, 0] = A[:, 1, 1] = s
+    A[:, :2, 2], A[:, 2, 2] = d, 1.0
+    want = ((uv - d[:, None]) / s[:, None, None]).mean(1)
+    np.testing.assert_allclose(search.peak_centre(jnp.asarray(hm), A), want, rtol=1e-6)
+
+
 def test_candidate_windows_tile_the_frame_at_each_depth():
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     cfg = search.SearchConfig(depths=(1000.0, 500.0), stride=0.5)
@@ -334,7 +351,7 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
     K = frames[0][1]
     frames += [(np.round(255 * np.asarray(background(jax.random.key(100 + s), 480, 640)))
                 .astype(np.uint8), K) for s in range(2)]  # clutter: weak candidates
-    moved = 0
+    moved = moved_far = 0
     for rgb, K in frames:
         for o in range(1, 6):
             found = est.search(rgb, K, o)
@@ -348,7 +365,17 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
             box, score = est.choose(rgb, K, o, found)
             np.testing.assert_allclose(box, found.boxes[i], atol=1e-5)
             assert score == pytest.approx(float(found.scores[i]))
-            np.testing.assert_allclose(est.search_window(rgb, K, o)[0], box, atol=1e-5)
+            # search_window: the chosen box re-centred on stage 1's peaks on its window
+            # (argmax of each channel of the window's heatmaps, back through A, numpy)
+            w, A = est.windows(rgb, K, o, [box])
+            hm, A = est.heatmaps(o, w, A, searched=True)
+            h = np.asarray(hm[0], np.float64).reshape(-1, 8).argmax(0)
+            side = hm.shape[1]
+            img = np.linalg.solve(np.asarray(A[0], np.float64),
+                                  np.stack([h % side, h // side, np.ones(8)]))[:2].T
+            want = np.concatenate([img.mean(0) - (box[2:] - 1) / 2, box[2:]])
+            np.testing.assert_allclose(est.search_window(rgb, K, o)[0], want, atol=1e-3)
+            moved_far += np.abs(want[:2] - box[:2]).max() > 0.05 * box[2:].max()
             moved += i != 0
             # fewer candidates than `rerank`: the batch padded, the choice among those
             two = search.Detections(found.boxes[:2], found.scores[:2])
@@ -356,6 +383,12 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
                                        found.boxes[int(np.argmax(pres[:2]))], atol=1e-5)
     # pinned: the choices (of 50) that are not the detector's best
     assert moved == 10, moved
+    assert moved_far == 30, moved_far  # pinned: re-centred by over 5% of the box side
+    off = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
+                                                                     recentre=False))
+    rgb, K = frames[0]
+    np.testing.assert_allclose(off.search_window(rgb, K, 1)[0],
+                               est.choose(rgb, K, 1, est.search(rgb, K, 1))[0])
     one = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
                                                                      rerank=1))
     rgb, K = frames[-1]
@@ -475,10 +508,11 @@ def test_predict_takes_stage_1_of_the_chosen_window_from_the_choice(lmo_tiny, zo
 
     monkeypatch.setattr(Estimator, "heatmaps", counted)
     out = est.predict(rgb, K, [2], methods=["deephmap"])
-    assert batches == [est.search_config.rerank]  # the choice's batch, not the window again
+    # the choice's batch and the re-centred window's, not the window again
+    assert batches == [est.search_config.rerank, 1]
     again = est.predict_frames([rgb], K, 2, [None], ["deephmap"], jax.random.PRNGKey(0),
                                searched=[(c.box, c.score)])["deephmap"]
-    assert batches[1:] == [1]  # a (box, score) alone: stage 1 on its window
+    assert batches[2:] == [1]  # a (box, score) alone: stage 1 on its window
     np.testing.assert_allclose(out[2]["deephmap"]["t"], again["t"][0], rtol=1e-4, atol=1e-2)
     np.testing.assert_allclose(out[2]["deephmap"]["R"], again["R"][0], atol=1e-4)
     assert out[2]["deephmap"]["valid"] == bool(again["valid"][0])

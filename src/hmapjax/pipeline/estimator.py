@@ -24,7 +24,8 @@ box, `search` finds one (pipeline/search.py, detection mode): the run's detector
 has one (a `detector/` workdir of task detector; its boxes then moved by the box refiner
 when there is a `refiner/` workdir), else stage 1's own coarse-to-fine sliding-window
 search; `search_window` is its best box and score (`choose`: with a detector, the best of
-its first candidates by their presence scores), and `presence` the absent call made
+its first candidates by their presence scores, then `recentre`d on stage 1's peaks on its
+window), and `presence` the absent call made
 once stage 1 has seen that box's window (search.presence). The search's windows go through the
 object's `stage1_search/obj_XXXXXX/` net when the run has one (task heatmap with
 heatmap.windows "search": trained on windows off like the search's boxes), else through
@@ -58,9 +59,9 @@ MODELS_INFO = "models_info.json"
 
 class Choice(NamedTuple):
     """The search's box the pipeline takes in one frame (Estimator.search_choice): its bbox
-    xywh and the search's score; where the choice ran stage 1 on its window on the way
-    (a verified choice among several candidates), that window's confidence
-    (search.window_confidence) and its heatmaps and map A at the back-end's size
+    xywh and the search's score; where stage 1 ran on its window on the way (a verified
+    choice among several candidates, a re-centred box: Estimator.recentre), that window's
+    confidence (search.window_confidence) and its heatmaps and map A at the back-end's size
     (1,128,128,8), (1,3,3), which predict_frames then takes instead of running stage 1 on
     the window again; else None."""
 
@@ -296,20 +297,42 @@ class Estimator:
 
     def search_window(self, image, K, obj_id: int):
         """The search's box (bbox xywh) and its score (search.present: the search's own
-        call; the pipeline's is `presence`): `choose` of its candidates."""
+        call; the pipeline's is `presence`): `choose` of its candidates, `recentre`d."""
         return self.search_choice(image, K, obj_id)[:2]
 
     def search_choice(self, image, K, obj_id: int) -> Choice:
         """`search_window` as a Choice (with the chosen window's stage-1 output where the
         choice computed it)."""
-        return self._choose(image, K, obj_id, self.search(image, K, obj_id))
+        return self._take(image, K, obj_id, self.search(image, K, obj_id))
+
+    def _take(self, image, K, obj_id: int, found: search.Detections) -> Choice:
+        """The box the pipeline takes of the search's candidates: `choose`, then `recentre`."""
+        return self.recentre(image, K, obj_id, self._choose(image, K, obj_id, found))
+
+    def recentre(self, image, K, obj_id: int, choice: Choice) -> Choice:
+        """With search_config.recentre and a detector's box (`detects`): the choice's box
+        moved, its size kept, to centre on the mean of stage 1's 8 channel peaks on its
+        window (search.peak_centre; stage 1 run on that window first where the choice did
+        not), and stage 1 on the moved window: its confidence, heatmaps and A. Else the
+        choice as it is."""
+        if not (self.search_config.recentre and self.detects(obj_id)):
+            return choice
+        hm, A = choice.heatmaps, choice.A
+        if hm is None:
+            w, A = self.windows(image, K, obj_id, [choice.box])
+            hm, A = self.heatmaps(obj_id, w, A, searched=True)
+        box = np.asarray(choice.box, np.float64).copy()
+        box[:2] = search.peak_centre(hm, A)[0] - (box[2:] - 1) / 2
+        w, A = self.windows(image, K, obj_id, [box])
+        hm, A = self.heatmaps(obj_id, w, A, searched=True)
+        return Choice(box, choice.score, float(search.window_confidence(hm)[0]), hm, A)
 
     def choose(self, image, K, obj_id: int, found: search.Detections):
         """The box (bbox xywh) and score of the search's candidates `found` that the
-        pipeline takes: with search_config.rerank > 1 and the presence call verified (a
+        pipeline chooses: with search_config.rerank > 1 and the presence call verified (a
         detector's scores), of the first `rerank` candidates the one whose presence score
         (`presence`: stage 1 run on each one's window, in one batch) is highest, else the
-        search's best."""
+        search's best (the pipeline then `recentre`s it: search_window)."""
         return self._choose(image, K, obj_id, found)[:2]
 
     def _choose(self, image, K, obj_id: int, found: search.Detections) -> Choice:
@@ -371,7 +394,7 @@ class Estimator:
         found = {}
         if todo:  # every object without a box in one search of the frame
             t0 = time.perf_counter()
-            found = {o: self._choose(image, K, o, d)
+            found = {o: self._take(image, K, o, d)
                      for o, d in self.search_objects(image, K, todo).items()}
             times["search"] = 1e3 * (time.perf_counter() - t0)
         for obj_id in obj_ids:

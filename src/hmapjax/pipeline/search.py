@@ -43,6 +43,7 @@ import numpy as np
 from flax import nnx
 
 from hmapjax import metrics
+from hmapjax.data.heatmaps import global_max
 from hmapjax.data.windows import DEFAULT_SCALE, crop_window, square_box
 from hmapjax.models import refiner
 from hmapjax.models.detector import decode, downscale
@@ -91,7 +92,19 @@ class SearchConfig:
     over objects) 95.0% at 1, 96.5% at 3, DeepHMap 2-D 5 px 63.6 -> 64.3%. Two and six
     candidates (a throwaway script, the same instances, pooled) found 0.1 points fewer and
     0.1 more than three. The cost: stage 1 on `rerank` windows per object and frame (one
-    batch, padded to `rerank`) before the chosen window's own pass."""
+    batch, padded to `rerank`).
+
+    recentre: the chosen detector box is then moved (its size kept) so that its centre is
+    the mean of stage 1's 8 channel peaks on its window (`peak_centre`: the projected box
+    corners' estimates; stage1_search re-centres the same way), and stage 1 runs on the
+    moved window, which the poses and the presence call then use (Estimator.search_choice).
+    Chosen on lmo-tiny-val's 360 val frames (1713 instances, 1376 at
+    least half visible; a throwaway run of search_variants.scores with it off and on, the
+    zoo's det3000 detector, docs/results.md "session 24"): recall 96.7 -> 97.5% (+0.8
+    [+0.2, +1.4] pooled), the median centre error 0.048 -> 0.035 of the GT's side; the poses
+    within noise (DeepHMap 2-D 5 px -0.2 [-1.4, +1.0], DeepHMap++ -0.5 [-1.8, +0.7]). The
+    cost: stage 1 on one more window per object and frame. Stage 1's peaks on the scaled
+    windows (0.8, 0.9x) as further candidates, chosen by presence, found fewer (95.7%)."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
@@ -104,6 +117,7 @@ class SearchConfig:
     verify: bool = True
     verified_threshold: float = 0.34
     rerank: int = 3
+    recentre: bool = True
 
 
 class Detections(NamedTuple):
@@ -118,6 +132,16 @@ def present(score: float, config: SearchConfig) -> bool:
     """The search's own call: the object is in the frame, its best search score reaches
     the absent threshold."""
     return bool(score >= config.absent_threshold)
+
+
+def peak_centre(heatmaps, A) -> np.ndarray:
+    """Each window's object centre (W,2) in image px (u, v): the mean of its heatmaps'
+    (W,S,S,8) 8 channel global maxima (data.heatmaps.global_max, window px), mapped back to
+    the image through its map A (W,3,3) (window px = A @ image px)."""
+    uv, _ = global_max(heatmaps)
+    Ai = np.linalg.inv(np.asarray(A, np.float64))
+    img = np.asarray(uv, np.float64) @ Ai[:, :2, :2].transpose(0, 2, 1) + Ai[:, None, :2, 2]
+    return img.mean(1)
 
 
 def window_confidence(heatmaps) -> np.ndarray:
