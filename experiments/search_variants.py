@@ -6,6 +6,8 @@ large costs 5-10 points of 2-D 5 px).
     python experiments/search_variants.py train --variant aspect  # ~15-45 min, resumable
     python experiments/search_variants.py eval [--variants aspect] [--split val|test] [--passes 1]
         [--rerank 1 3]  # rows of each run at each SearchConfig.rerank
+        [--recentre 0 1]  # rows with and without SearchConfig.recentre
+    python experiments/search_variants.py eval --variants  # no names: the zoo's rows alone
         [--data lmo-tiny-val]  # val: zoo.VAL_FRAMES frames, lmo-tiny's 60 among them
     python experiments/search_variants.py eval --variants det6000 sharp128 det6000+sharp128
         # a combination: one variant's detector and another's refiner in one run
@@ -21,7 +23,8 @@ TRAIN_DATA: another of zoo.dataset's)
 into WORK/<variant>-run/<stage>; the run folder gets copies of every other zoo stage, so
 it is the zoo run with that one stage replaced.
 eval: detection mode (the run's detector, then PASSES passes of its refiner: the zoo's and
-each of `--variants`, default every trained one) on every instance >= 10% visible:
+each of `--variants`, default every one trained to its end, `finished`) on every instance
+>= 10% visible:
 recall (IoU >= 0.5 with the GT bbox_obj) on those >= 50% visible (the mean over objects,
 as docs/tables/detection.md), the boxes' centre error, size ratio and aspect ratio, and
 DeepHMap / DeepHMap++ 2-D 5 px and ADD(-S) 0.1 d (absent calls are failures), each row
@@ -281,16 +284,16 @@ def evaluate(split: str = "val", variants=None, work: Path = WORK, out: Path = O
 
     if min(rerank) < 1:  # before any evaluation runs
         raise ValueError(f"--rerank {min(rerank)}: at least 1 (1: the detector's best)")
-    data = dataset(data_name)
-    info = bop.load_models_info(data / "models" / "models_info.json")
     trained = [v for v in VARIANTS if finished(work, v)]
     variants = list(trained if variants is None else variants)
     wanted = {v for name in variants for v in parts(name)}
-    if missing := sorted(wanted - set(trained)):
+    if missing := sorted(wanted - set(trained)):  # before the data is read or made
         raise SystemExit("; ".join(
-            f"{run_dir(work, v)}: not trained to its end (step {progress(work, v)[0]} of "
-            f"{progress(work, v)[1]}; python experiments/search_variants.py train --variant {v})"
+            "{}: not trained to its end (step {} of {}; python experiments/search_variants.py"
+            " train --variant {})".format(run_dir(work, v), *progress(work, v), v)
             for v in missing))
+    data = dataset(data_name)
+    info = bop.load_models_info(data / "models" / "models_info.json")
     runs = {_label(DEFAULT_RUN, "zoo"): DEFAULT_RUN,
             **{_label(combined(v, work), v): combined(v, work) for v in variants}}
     res = {}

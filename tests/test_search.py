@@ -141,12 +141,14 @@ def test_peak_centre_is_the_mean_of_the_peaks_mapped_back_to_the_image():
     for w in range(2):
         for c in range(8):
             hm[w, uv[w, c, 1], uv[w, c, 0], c] = 1.0 + c  # row v, column u
-    s, d = np.array([0.5, 2.0]), np.array([[3.0, -4.0], [-10.0, 7.5]])
     A = np.zeros((2, 3, 3))
-    A[:, 0, 0] = A[:, 1, 1] = s
-    A[:, :2, 2], A[:, 2, 2] = d, 1.0
-    want = ((uv - d[:, None]) / s[:, None, None]).mean(1)
+    A[:, 2, 2] = 1.0
+    A[0, :2] = [[0.5, 0.0, 3.0], [0.0, 0.5, -4.0]]  # a window's: scale and shift
+    A[1, :2] = [[1.6, -1.2, -10.0], [0.3, 2.1, 7.5]]  # a general affine map
+    want = [np.mean([np.linalg.solve(A[w], [*uv[w, c], 1.0])[:2] for c in range(8)], 0)
+            for w in range(2)]
     np.testing.assert_allclose(search.peak_centre(jnp.asarray(hm), A), want, rtol=1e-6)
+    np.testing.assert_allclose(want[0], ((uv[0] - [3.0, -4.0]) / 0.5).mean(0))  # by hand
 
 
 def test_candidate_windows_tile_the_frame_at_each_depth():
@@ -336,6 +338,19 @@ def test_the_shipped_detector_finds_rendered_objects_and_calls_clutter_absent(lm
         assert p >= thr, (o, p)
 
 
+def recentred(est, rgb, K, o, box):
+    """box re-centred on stage 1's peaks on its window, in numpy: the argmax of each
+    channel of the window's heatmaps, back through its A, their mean the new centre."""
+    w, A = est.windows(rgb, K, o, [box])
+    hm, A = est.heatmaps(o, w, A, searched=True)
+    h = np.asarray(hm[0], np.float64).reshape(-1, 8).argmax(0)
+    side = hm.shape[1]
+    img = np.linalg.solve(np.asarray(A[0], np.float64),
+                          np.stack([h % side, h // side, np.ones(8)]))[:2].T
+    box = np.asarray(box, np.float64)
+    return np.concatenate([img.mean(0) - (box[2:] - 1) / 2, box[2:]])
+
+
 def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_estimator):
     # Estimator.choose: of the detector's first `rerank` candidates, the one whose presence
     # score is highest, against each candidate's window through stage 1 alone, one at a
@@ -366,14 +381,7 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
             np.testing.assert_allclose(box, found.boxes[i], atol=1e-5)
             assert score == pytest.approx(float(found.scores[i]))
             # search_window: the chosen box re-centred on stage 1's peaks on its window
-            # (argmax of each channel of the window's heatmaps, back through A, numpy)
-            w, A = est.windows(rgb, K, o, [box])
-            hm, A = est.heatmaps(o, w, A, searched=True)
-            h = np.asarray(hm[0], np.float64).reshape(-1, 8).argmax(0)
-            side = hm.shape[1]
-            img = np.linalg.solve(np.asarray(A[0], np.float64),
-                                  np.stack([h % side, h // side, np.ones(8)]))[:2].T
-            want = np.concatenate([img.mean(0) - (box[2:] - 1) / 2, box[2:]])
+            want = recentred(est, rgb, K, o, box)
             np.testing.assert_allclose(est.search_window(rgb, K, o)[0], want, atol=1e-3)
             moved_far += np.abs(want[:2] - box[:2]).max() > 0.05 * box[2:].max()
             moved += i != 0
@@ -387,14 +395,18 @@ def test_the_pipeline_takes_the_candidate_with_the_best_presence(lmo_tiny, zoo_e
     off = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
                                                                      recentre=False))
     rgb, K = frames[0]
-    np.testing.assert_allclose(off.search_window(rgb, K, 1)[0],
-                               est.choose(rgb, K, 1, est.search(rgb, K, 1))[0])
+    chosen = est.choose(rgb, K, 1, est.search(rgb, K, 1))[0]
+    np.testing.assert_allclose(off.search_window(rgb, K, 1)[0], chosen)
+    assert not np.allclose(est.search_window(rgb, K, 1)[0], chosen, atol=1e-3)  # moved
     one = dataclasses.replace(est, search_config=dataclasses.replace(est.search_config,
                                                                      rerank=1))
     rgb, K = frames[-1]
     found = one.search(rgb, K, 1)
     assert one.choose(rgb, K, 1, found)[1] == float(found.scores[0])
     np.testing.assert_allclose(one.choose(rgb, K, 1, found)[0], found.boxes[0])
+    # no choice among candidates (no heatmaps from it): stage 1 on the best's window first
+    np.testing.assert_allclose(one.search_window(rgb, K, 1)[0],
+                               recentred(one, rgb, K, 1, found.boxes[0]), atol=1e-3)
 
 
 def test_detection_mode_scores_the_search_windows_and_fails_absent_calls(lmo_tiny,

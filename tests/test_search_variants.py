@@ -71,7 +71,7 @@ def test_a_plain_eval_scores_the_pipelines_own_choice_among_candidates():
     assert sv.RECENTRE == (SearchConfig().recentre,)
 
 
-def test_only_a_variant_trained_to_its_end_is_evaluated(tmp_path):
+def test_only_a_variant_trained_to_its_end_is_evaluated(tmp_path, monkeypatch):
     # a killed training (its newest checkpoint short of its config's steps) is not a
     # variant's result: not among the default rows, and named with its step when asked for
     import json
@@ -85,7 +85,8 @@ def test_only_a_variant_trained_to_its_end_is_evaluated(tmp_path):
     assert sv.progress(work, "det6000") == (3000, 6000)
     assert sv.progress(work, "det3000") == (None, None)
     assert not sv.finished(work, "det6000") and not sv.finished(work, "det3000")
-    with pytest.raises(SystemExit, match="step 3000 of 6000"):
+    monkeypatch.setattr(sv, "dataset", lambda *a: pytest.fail("the data read (or made)"))
+    with pytest.raises(SystemExit, match="step 3000 of 6000"):  # before the data
         sv.evaluate("val", ["det6000"], work=work, out=tmp_path / "out")
     (wd / "checkpoints" / "6000").mkdir()
     assert sv.finished(work, "det6000")

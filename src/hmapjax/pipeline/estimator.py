@@ -364,7 +364,8 @@ class Estimator:
     def search_presence(self, image, K, obj_id: int):
         """The search's box in a frame (bbox xywh; `search_window`), its score, its presence
         score and the threshold that must reach (`presence`: stage 1's confidence on the
-        box's window, from the choice's batch where it ran one)."""
+        box's window, from the Choice where stage 1 ran on it: the choice's batch or the
+        re-centred window's own pass)."""
         box, score, conf, _, _ = self.search_choice(image, K, obj_id)
         if conf is None:  # not computed by the choice: stage 1 on the box's window
             w, A = self.windows(image, K, obj_id, [box])

@@ -11,11 +11,12 @@ ADD(-S) at 0.1 d, the 2-D projection metric at 5 px (sec. 4.1) and, for YCB-V-st
 the ADD-S AUC (VOCap, 0.1 m). pipeline/report.py writes the files.
 
 windows="search" is *detection mode*: each instance's window is cut around the box the
-run's search finds in its frame (Estimator.search: its detector, else stage 1 alone)
-instead of the GT box; an instance the pipeline calls absent (Estimator.presence: the
-search's score verified by stage 1's confidence on the window) counts as a failure for
-every method, and the report adds the search's
-recall (IoU >= 0.5 with the GT bbox_obj) and its time per frame.
+run's search takes in its frame (Estimator.search_window: its detector's candidates, the
+choice among them and the chosen box re-centred, else stage 1 alone) instead of the GT
+box; an instance the pipeline calls absent (Estimator.presence: the search's score
+verified by stage 1's confidence on the window) counts as a failure for every method, and
+the report adds the search's recall (IoU >= 0.5 with the GT bbox_obj) and its time per
+frame.
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ DEFAULT_SCALE), scores (k,) best first. `present(score, config)` is the search's
 "object absent" decision: a score under SearchConfig.absent_threshold (chosen on val
 frames with and without the object, on the detector's best candidates; the pipeline gives
 it the chosen candidate's, Estimator.choose) says the object is not in the frame. The
-pipeline (Estimator.predict, harness.evaluate) decides after stage 1 has seen the chosen
-box's window:
+pipeline (Estimator.predict, harness.evaluate) decides after stage 1 has seen the window
+of the box it takes (the chosen candidate re-centred on stage 1's peaks, SearchConfig.recentre):
 `presence` verifies a detector's score with stage 1's confidence on that window
 (`window_confidence`: the mean of its merged heatmaps' 8 channel peaks), their geometric
 mean against SearchConfig.verified_threshold (`verified`).
@@ -80,7 +80,10 @@ class SearchConfig:
     --split val --data lmo-tiny-val`) the fewest errors are at 0.32, 43 against 0.34's 47
     (a throwaway count over 0.28-0.39): within noise, kept (0.32 would call 12 absent
     frames present, not 7). A run whose search windows go through another net should
-    choose its own (docs/results.md "Detection mode").
+    choose its own (docs/results.md "Detection mode"). With `recentre` (session 24; python
+    experiments/detection.py --split val --data lmo-tiny-val) the fewest errors there are
+    at 0.30 (32 present instances called absent and 10 of 210 absent frames called present
+    at 0.34, against 41 and 7 before): 0.34 kept, not re-tuned.
 
     rerank: the pipeline takes, of the detector's first `rerank` candidates (after NMS and
     the refiner), the one with the highest verified presence score (Estimator.choose;
@@ -98,13 +101,14 @@ class SearchConfig:
     the mean of stage 1's 8 channel peaks on its window (`peak_centre`: the projected box
     corners' estimates; stage1_search re-centres the same way), and stage 1 runs on the
     moved window, which the poses and the presence call then use (Estimator.search_choice).
-    Chosen on lmo-tiny-val's 360 val frames (1713 instances, 1376 at
-    least half visible; a throwaway run of search_variants.scores with it off and on, the
-    zoo's det3000 detector, docs/results.md "session 24"): recall 96.7 -> 97.5% (+0.8
-    [+0.2, +1.4] pooled), the median centre error 0.048 -> 0.035 of the GT's side; the poses
-    within noise (DeepHMap 2-D 5 px -0.2 [-1.4, +1.0], DeepHMap++ -0.5 [-1.8, +0.7]). The
-    cost: stage 1 on one more window per object and frame. Stage 1's peaks on the scaled
-    windows (0.8, 0.9x) as further candidates, chosen by presence, found fewer (95.7%)."""
+    Chosen on lmo-tiny-val's 360 val frames (1713 instances, 1376 at least half visible;
+    `python experiments/search_variants.py eval --variants --data lmo-tiny-val --passes 1
+    --recentre 0 1`, docs/tables/search_zoo_val360.md; the zoo's det3000 detector): recall
+    96.7 -> 97.5% (+0.8 [+0.2, +1.4] pooled), the median centre error 0.05 -> 0.04 of the
+    GT's side; the poses within noise (DeepHMap 2-D 5 px -0.2 [-1.4, +1.0], DeepHMap++
+    -0.5 [-1.8, +0.7]). The cost: stage 1 on one more window per object and frame. The
+    candidates' windows scaled 0.8x and 0.9x as further candidates, chosen by presence,
+    found fewer (95.7%; a throwaway script)."""
 
     depths: tuple[float, ...] = (650.0, 870.0, 1170.0)
     stride: float = 0.5
